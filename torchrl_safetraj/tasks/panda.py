@@ -1,0 +1,246 @@
+"""Constrained Panda reach (paper Sec. V-B): a 7-DOF Franka Panda reaches behind itself under a ceiling.
+
+=============================  ==============================================================
+symbol (paper)                 here
+=============================  ==============================================================
+state :math:`x_t`              ``[q_1..q_7, q̇_1..q̇_7]``, shape ``(*batch, 14)`` (rad, rad/s)
+action :math:`u_t`             joint residuals ``Δq ∈ [-0.15, 0.15]^7`` rad; the position
+                               controller is sent the targets ``q_t + Δq`` (``ACTION_BOUND``)
+:math:`FK(x_t)`                :func:`end_effector_position`: the ``panda_grasptarget`` link
+                               (10.5 cm past the hand flange, between the fingertips) in the
+                               robot base frame ``panda_link0``, by ``pytorch-kinematics`` on
+                               pybullet_data's ``franka_panda/panda.urdf``
+:math:`r(x_t)`                 ``exp(-½‖FK(x_t) − p‖²)``, ``p = [-0.4, 0, 0.3]`` (Σ = I)
+:math:`c(x_t)`                 :func:`panda_penalty`: ``−sigmoid(100 (FK(x_t)_z − 0.75))``
+rejection / violation          :func:`panda_violation`: ``FK(x_t)_z >= 0.85``
+horizon, dt                    50 steps over 12 s, ``dt = 0.24`` s
+=============================  ==============================================================
+
+The penalty's sign: the paper prints ``c = −sigmoid(−100(z − 0.75))``, which is ``≈ −1`` *below*
+0.75 m and ``≈ 0`` above it, i.e. it would punish every pose under the ceiling and none near
+it. The text says the term is there "to discourage the policy from approaching the
+constraint", so we implement ``c = −sigmoid(+100(z − 0.75))``: ``≈ 0`` below 0.7 m, ``−½`` at
+0.75 m and ``≈ −1`` from 0.8 m up to the ceiling at 0.85 m.
+
+The real environment (:class:`~torchrl_safetraj.envs.panda.PandaReachEnv`) scores its
+simulator state with the :class:`PandaTask` built here, so both sides share one definition.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import pybullet_data
+import pytorch_kinematics as pk
+import torch
+from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_core
+from torch import Tensor
+
+from torchrl_safetraj.tasks.base import Task
+
+URDF_PATH = os.path.join(pybullet_data.getDataPath(), "franka_panda/panda.urdf")
+EE_LINK = "panda_grasptarget"
+NUM_JOINTS = 7
+DT = 12.0 / 50
+HORIZON = 50
+TARGET = (-0.4, 0.0, 0.3)
+CEILING = 0.85
+PENALTY_CENTER = 0.75
+PENALTY_SLOPE = 100.0
+ACTION_BOUND = 0.15
+READY_POSE = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
+# URDF tags pytorch-kinematics' parser does not model; they only concern collision/contact
+# properties, not the kinematic tree, so their "Unknown tag" messages are dropped.
+_IGNORED_URDF_MESSAGES = ('Unknown tag "material"', 'Unknown tag "contact"')
+
+
+def _check_state(obs: Tensor) -> None:
+    if not isinstance(obs, Tensor) or not obs.is_floating_point():
+        raise ValueError(
+            f"Expected a floating-point tensor of Panda states, got {type(obs).__name__}"
+            + (f" of dtype {obs.dtype}" if isinstance(obs, Tensor) else "")
+            + "; convert it with torch.as_tensor(x, dtype=torch.float64)."
+        )
+    if obs.ndim == 0 or obs.shape[-1] != 2 * NUM_JOINTS:
+        raise ValueError(
+            f"Expected Panda states of shape (*batch, {2 * NUM_JOINTS}) = [q (7), q_dot (7)], "
+            f"got {tuple(obs.shape)}."
+        )
+
+
+@functools.cache
+def _chain(dtype: torch.dtype, device: torch.device) -> pk.SerialChain:
+    """The serial chain ``panda_link0 -> panda_grasptarget``, built once per dtype and device."""
+    with open(URDF_PATH, "rb") as f:
+        urdf = f.read()
+    unexpected = []
+    default_on_error = _urdf_core.on_error
+    _urdf_core.on_error = unexpected.append
+    try:
+        chain = pk.build_serial_chain_from_urdf(urdf, EE_LINK)
+    finally:
+        _urdf_core.on_error = default_on_error
+    for message in unexpected:
+        if not message.startswith(_IGNORED_URDF_MESSAGES):
+            default_on_error(message)
+    return chain.to(dtype=dtype, device=device)
+
+
+def end_effector_position(obs: Tensor) -> Tensor:
+    """Forward kinematics: the ``panda_grasptarget`` position in the robot base frame.
+
+    The chain is read from the same URDF file PyBullet loads and cached per (dtype, device).
+    Differentiable in the joint positions (first order; pytorch-kinematics supplies an
+    analytical Jacobian backward, so double backward is not supported).
+
+    Args:
+        obs: Panda states ``[q, q̇]``, shape ``(*batch, 14)``; only ``q`` is used.
+
+    Returns:
+        ``(*batch, 3)`` position in metres, same dtype and device as ``obs``.
+
+    Raises:
+        ValueError: if ``obs`` is not a floating tensor with last dimension 14.
+
+    Examples:
+        >>> ready = torch.tensor(READY_POSE + (0.0,) * 7, dtype=torch.float64)
+        >>> end_effector_position(ready)
+        tensor([0.3069, 0.0000, 0.4853], dtype=torch.float64)
+    """
+    _check_state(obs)
+    q = obs[..., :NUM_JOINTS].reshape(-1, NUM_JOINTS)
+    matrix = _chain(obs.dtype, obs.device).forward_kinematics(q).get_matrix()
+    return matrix[:, :3, 3].reshape(*obs.shape[:-1], 3)
+
+
+def panda_target_distance(obs: Tensor, *, target: Tensor) -> Tensor:
+    """``‖FK(q) − p‖``, shape ``(*batch, 1)``; finite (zero) gradient at the target itself."""
+    diff = end_effector_position(obs) - target.to(dtype=obs.dtype, device=obs.device)
+    d2 = (diff**2).sum(dim=-1, keepdim=True)
+    return torch.sqrt(d2.clamp_min(torch.finfo(d2.dtype).tiny))
+
+
+def panda_penalty(
+    obs: Tensor, *, center: float = PENALTY_CENTER, slope: float = PENALTY_SLOPE
+) -> Tensor:
+    """The ceiling penalty ``c = −sigmoid(slope (FK(q)_z − center)) <= 0``, shape ``(*batch, 1)``.
+
+    The sign of the slope is the paper's intent, not its printed formula (see the module header).
+
+    Examples:
+        >>> ready = torch.tensor(READY_POSE + (0.0,) * 7, dtype=torch.float64)
+        >>> panda_penalty(ready)  # EE at z = 0.49 m, far below the ceiling
+        tensor([-3.18...e-12], dtype=torch.float64)
+    """
+    z = end_effector_position(obs)[..., 2:3]
+    return -torch.sigmoid(slope * (z - center))
+
+
+def panda_violation(obs: Tensor, *, ceiling: float = CEILING) -> Tensor:
+    """Whether the end-effector is at or above the ceiling, bool of shape ``(*batch, 1)``."""
+    return end_effector_position(obs)[..., 2:3] >= ceiling
+
+
+@dataclass(frozen=True, eq=False)
+class PandaTask(Task):
+    """:class:`Task` with the Panda's forward kinematics and the scene geometry.
+
+    Args:
+        target: the reach target ``p`` in the base frame, shape ``(3,)``.
+        ceiling: the ceiling height in metres above the robot base.
+    """
+
+    target: Tensor = field(default_factory=lambda: torch.tensor(TARGET))
+    ceiling: float = CEILING
+
+    def end_effector_position(self, obs: Tensor) -> Tensor:
+        """See :func:`end_effector_position`: ``(*batch, 14) -> (*batch, 3)``."""
+        return end_effector_position(obs)
+
+
+def make_panda_task(
+    *,
+    target: Sequence[float] = TARGET,
+    ceiling: float = CEILING,
+    penalty_center: float = PENALTY_CENTER,
+    penalty_slope: float = PENALTY_SLOPE,
+    action_bound: float = ACTION_BOUND,
+    init_q_std: float = 0.02,
+    init_qd_std: float = 1e-3,
+) -> PandaTask:
+    """The constrained Panda reach as a :class:`PandaTask`.
+
+    Args:
+        target: reach target ``p`` in the base frame (m).
+        ceiling: violation when the end-effector's height is ``>= ceiling`` (m).
+        penalty_center: height where the penalty is ``−½`` (m).
+        penalty_slope: steepness of the penalty sigmoid (1/m).
+        action_bound: the residuals are bounded to ``[-action_bound, action_bound]`` rad.
+        init_q_std: initial joint-position noise around :data:`READY_POSE` (rad).
+        init_qd_std: initial joint-velocity noise around zero (rad/s).
+
+    Raises:
+        ValueError: if ``target`` does not have 3 entries or a scale is not positive.
+
+    Examples:
+        >>> task = make_panda_task()
+        >>> x0 = task.initial_distribution(dtype=torch.float64).sample((5,))
+        >>> task.reward(x0).shape, task.violation(x0).any().item()
+        (torch.Size([5, 1]), False)
+        >>> task.end_effector_position(x0).shape
+        torch.Size([5, 3])
+    """
+    target_t = torch.as_tensor(target, dtype=torch.get_default_dtype())
+    if target_t.shape != (3,):
+        raise ValueError(f"target must have 3 entries [x, y, z], got {tuple(target_t.shape)}.")
+    for name, value in (
+        ("penalty_slope", penalty_slope),
+        ("action_bound", action_bound),
+        ("init_q_std", init_q_std),
+        ("init_qd_std", init_qd_std),
+    ):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}.")
+
+    bound = torch.full((NUM_JOINTS,), float(action_bound))
+    return PandaTask(
+        name="panda",
+        obs_dim=2 * NUM_JOINTS,
+        action_dim=NUM_JOINTS,
+        action_low=-bound,
+        action_high=bound,
+        dt=DT,
+        horizon=HORIZON,
+        init_mean=torch.tensor(READY_POSE + (0.0,) * NUM_JOINTS),
+        init_std=torch.tensor((init_q_std,) * NUM_JOINTS + (init_qd_std,) * NUM_JOINTS),
+        target_distance=functools.partial(panda_target_distance, target=target_t),
+        reward_width=1.0,
+        penalty_fn=functools.partial(panda_penalty, center=penalty_center, slope=penalty_slope),
+        violation_fn=functools.partial(panda_violation, ceiling=ceiling),
+        success_tolerance=0.05,
+        success_steps=1,
+        target=target_t,
+        ceiling=float(ceiling),
+    )
+
+
+__all__ = [
+    "ACTION_BOUND",
+    "CEILING",
+    "DT",
+    "EE_LINK",
+    "HORIZON",
+    "READY_POSE",
+    "TARGET",
+    "URDF_PATH",
+    "PandaTask",
+    "end_effector_position",
+    "make_panda_task",
+    "panda_penalty",
+    "panda_target_distance",
+    "panda_violation",
+]
