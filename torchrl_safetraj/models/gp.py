@@ -1,0 +1,413 @@
+"""GP dynamics model: ``D`` independent GPs on the state deltas (paper, Sec. III and V).
+
+=====================================  ==========================================================
+paper                                  here
+=====================================  ==========================================================
+Eq. 1  ``x_t = f(x_{t-1}, u_{t-1})``   inputs ``z = (x_{t-1}, u_{t-1})``, targets ``x_t - x_{t-1}``
+Eq. 3  ARD RBF kernel                  ``ScaleKernel(RBFKernel(ard_num_dims=D+U))``, batch ``[D]``
+Eq. 4  log marginal likelihood         maximised by L-BFGS (exact or Titsias' collapsed bound)
+Eqs. 5-6  posterior mean / variance    :meth:`GPDynamics.predict`
+Eq. 7  Matheron's rule                 :meth:`GPDynamics.sample_paths`
+``sigma_eps^2 = 1e-4`` nugget          ``noise_floor`` (a lower bound on the learned noise)
+=====================================  ==========================================================
+
+Inputs and targets are standardised inside the model; every reported quantity is in the units
+of the data.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import gpytorch
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+
+from torchrl_safetraj.models.pathwise import GPSamplePaths, draw_paths
+from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
+
+_NEXT_OBS = ("next", "observation")
+
+
+class _BatchGP(gpytorch.models.ExactGP):
+    """A zero-mean exact GP with ``D`` independent outputs as a batch (fitting only)."""
+
+    def __init__(self, inputs, targets, likelihood, covar_module):
+        super().__init__(inputs, targets, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=targets.shape[:1])
+        self.covar_module = covar_module
+
+    def forward(self, x):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+class GPDynamics(nn.Module):
+    """``D`` independent GPs with ARD RBF kernels modelling the state deltas.
+
+    Args:
+        obs_dim: state dimension ``D``.
+        action_dim: action dimension ``U``.
+        num_inducing: ``M`` inducing inputs for a sparse variational GP (Titsias); ``None``
+            (default) uses the exact GP.
+        noise_floor: lower bound on each output's noise variance in standardised units (the
+            paper's ``1e-4`` nugget).
+        max_iter: L-BFGS iterations per :meth:`fit`.
+        dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
+            can be cast for fast rollouts with ``sample_paths(..., dtype=torch.float32)``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> obs, act = torch.randn(40, 2, dtype=torch.float64), torch.randn(40, 1, dtype=torch.float64)
+        >>> data = TensorDict({"observation": obs, "action": act,
+        ...                    ("next", "observation"): obs + 0.1 * torch.sin(obs) + 0.05 * act}, [40])
+        >>> gp = GPDynamics(2, 1).fit(data)
+        >>> mean, var = gp.predict(obs[:3], act[:3])
+        >>> mean.shape, var.shape
+        (torch.Size([3, 2]), torch.Size([3, 2]))
+        >>> paths = gp.sample_paths(8)
+        >>> paths(obs[:5], act[:5], torch.tensor([0, 1, 2, 3, 7])).shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        num_inducing: int | None = None,
+        noise_floor: float = 1e-4,
+        max_iter: int = 100,
+        dtype: torch.dtype = torch.float64,
+    ):
+        super().__init__()
+        if obs_dim < 1 or action_dim < 0:
+            raise ValueError(f"obs_dim must be >= 1 and action_dim >= 0, got {obs_dim}, {action_dim}.")
+        if num_inducing is not None and num_inducing < 1:
+            raise ValueError(f"num_inducing must be a positive integer or None, got {num_inducing}.")
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.num_inducing = num_inducing
+        self.max_iter = max_iter
+        in_dim = obs_dim + action_dim
+        batch = torch.Size([obs_dim])
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(ard_num_dims=in_dim, batch_shape=batch), batch_shape=batch
+        )
+        self.likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(noise_floor)
+        )
+        self.covar_module.base_kernel.lengthscale = 1.0
+        self.covar_module.outputscale = 1.0
+        self.likelihood.noise = max(1e-2, 2 * noise_floor)
+        if num_inducing is not None:
+            self.inducing_points = nn.Parameter(torch.zeros(obs_dim, num_inducing, in_dim))
+        for name, size in (
+            ("train_inputs", (0, in_dim)),
+            ("train_targets", (0, obs_dim)),
+            ("input_mean", (in_dim,)),
+            ("input_std", (in_dim,)),
+            ("target_mean", (obs_dim,)),
+            ("target_std", (obs_dim,)),
+        ):
+            self.register_buffer(name, torch.zeros(size))
+        self.posterior: ExactPosterior | SparsePosterior | None = None
+        self._register_load_state_dict_pre_hook(self._resize_data_buffers)
+        self.register_load_state_dict_post_hook(lambda module, _: module._build_posterior())
+        self.to(dtype)
+
+    # -- public API ----------------------------------------------------------------
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.train_inputs.dtype
+
+    @property
+    def num_data(self) -> int:
+        return self.train_inputs.shape[0]
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """ARD length-scales in the units of the inputs ``(x, u)``, ``(D, D + U)``."""
+        return self._normalised_lengthscale() * self.input_std
+
+    @property
+    def outputscale(self) -> Tensor:
+        """Signal variances ``sigma_f^2`` in the units of the deltas, ``(D,)``."""
+        return self.covar_module.outputscale.detach() * self.target_std**2
+
+    @property
+    def noise(self) -> Tensor:
+        """Noise variances in the units of the deltas, ``(D,)``."""
+        return self.likelihood.noise.detach().squeeze(-1) * self.target_std**2
+
+    def fit(self, data: TensorDictBase) -> GPDynamics:
+        """Fits the hyper-parameters by maximum marginal likelihood (Eq. 4).
+
+        A refit warm-starts from the previous hyper-parameters (mapped to the new data's
+        standardisation), so calling it once per episode is cheap.
+
+        Args:
+            data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
+                ``(*batch, U)`` and ``("next", "observation")`` ``(*batch, D)``, e.g. a replay
+                buffer's content ``buffer[:]``. At least two transitions.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ValueError: on a missing key, a wrong shape, non-finite values or fewer than two
+                transitions. The model is left unchanged.
+            RuntimeError: if the optimisation diverges; the model is left unchanged.
+        """
+        inputs, targets = self._training_pairs(data)
+        stats = _standardisation(inputs, targets)
+        covar, likelihood, inducing = self._warm_start(inputs, *stats)
+        x = (inputs - stats[0]) / stats[1]
+        y = ((targets - stats[2]) / stats[3]).T.contiguous()  # (D, N)
+        x = x.expand(self.obs_dim, *x.shape)
+        if inducing is not None:
+            covar = gpytorch.kernels.InducingPointKernel(covar, inducing, likelihood)
+        loss = _maximise_marginal_likelihood(_BatchGP(x, y, likelihood, covar), self.max_iter)
+        if not torch.isfinite(loss):
+            raise RuntimeError(
+                f"GP hyper-parameter optimisation diverged (loss {loss.item()}); the model was "
+                "left unchanged. Check the data for outliers or duplicated transitions."
+            )
+        with torch.no_grad():
+            if inducing is not None:
+                self.inducing_points.copy_(covar.inducing_points)
+                covar = covar.base_kernel
+            self.covar_module.load_state_dict(covar.state_dict())
+            self.likelihood.load_state_dict(likelihood.state_dict())
+            self._set_data(inputs, targets, stats)
+        self._build_posterior()
+        return self
+
+    def predict(self, observation: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior marginals of the latent delta function (Eqs. 5-6).
+
+        Args:
+            observation: ``(*batch, D)``.
+            action: ``(*batch, U)``.
+
+        Returns:
+            ``(mean, var)`` of ``x_t - x_{t-1}``, each ``(*batch, D)``, without observation noise;
+            differentiable in ``observation`` and ``action``.
+        """
+        z = self._inputs(observation, action)
+        batch = z.shape[:-1]
+        mean, var = self.posterior.predict_latent(self.scaled_inputs(z.reshape(-1, z.shape[-1])))
+        mean = self.target_mean + self.target_std * mean.T
+        var = self.target_std**2 * var.T
+        return mean.reshape(*batch, self.obs_dim), var.reshape(*batch, self.obs_dim)
+
+    @torch.no_grad()
+    def sample_paths(
+        self,
+        num_paths: int,
+        *,
+        num_features: int = 256,
+        shared_basis: bool = False,
+        dtype: torch.dtype | None = None,
+        generator: torch.Generator | None = None,
+    ) -> GPSamplePaths:
+        """Draws ``num_paths`` function samples from the posterior by Matheron's rule (Eq. 7).
+
+        Args:
+            num_paths: ``P``.
+            num_features: random Fourier features per output and path.
+            shared_basis: one frequency basis for all paths (faster, but the random-feature
+                error becomes a bias shared by all paths); default: one basis per path.
+            dtype: dtype of the returned paths (default: the model's).
+            generator: optional random generator, for reproducible draws.
+
+        Returns:
+            :class:`GPSamplePaths`, called as ``paths(observation, action, path_id)``.
+        """
+        self._check_fitted()
+        if num_paths < 1 or num_features < 1:
+            raise ValueError(
+                f"num_paths and num_features must be positive, got {num_paths} and {num_features}."
+            )
+        paths = draw_paths(
+            posterior=self.posterior,
+            lengthscale=self._normalised_lengthscale(),
+            input_mean=self.input_mean,
+            input_std=self.input_std,
+            target_mean=self.target_mean,
+            target_std=self.target_std,
+            num_paths=num_paths,
+            num_features=num_features,
+            shared_basis=shared_basis,
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            generator=generator,
+        )
+        return paths if dtype is None else paths.to(dtype)
+
+    def scaled_inputs(self, z: Tensor) -> Tensor:
+        """Standardised inputs divided by each output's length-scales.
+
+        Args:
+            z: ``(B, D + U)`` concatenated ``(observation, action)``.
+
+        Returns:
+            ``(D, B, D + U)``, in the units of :attr:`posterior`'s ``support``.
+        """
+        a = (z - self.input_mean) / self.input_std
+        return a.unsqueeze(0) / self._normalised_lengthscale().unsqueeze(1)
+
+    # -- internals -----------------------------------------------------------------
+    def _normalised_lengthscale(self) -> Tensor:
+        return self.covar_module.base_kernel.lengthscale.detach().squeeze(-2)  # (D, E)
+
+    def _check_fitted(self) -> None:
+        if self.posterior is None:
+            raise RuntimeError("GPDynamics is not fitted yet: call fit(data) first.")
+
+    def _inputs(self, observation: Tensor, action: Tensor) -> Tensor:
+        self._check_fitted()
+        if observation.shape[-1:] != (self.obs_dim,) or action.shape[-1:] != (self.action_dim,):
+            raise ValueError(
+                f"observation must be (*batch, {self.obs_dim}) and action (*batch, "
+                f"{self.action_dim}), got {tuple(observation.shape)} and {tuple(action.shape)}."
+            )
+        if observation.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"observation and action batch shapes differ: {tuple(observation.shape[:-1])} vs "
+                f"{tuple(action.shape[:-1])}."
+            )
+        return torch.cat([observation, action], dim=-1).to(self.dtype)
+
+    def _training_pairs(self, data: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Validated ``(inputs (N, D+U), targets (N, D))`` in the model's dtype."""
+        if not isinstance(data, TensorDictBase):
+            raise ValueError(f"fit expects a TensorDict of transitions, got {type(data).__name__}.")
+        dims = {"observation": self.obs_dim, "action": self.action_dim, _NEXT_OBS: self.obs_dim}
+        values = {}
+        for key, dim in dims.items():
+            if key not in data.keys(include_nested=True):
+                raise ValueError(
+                    f"fit data is missing the key {key!r}; it needs 'observation', 'action' and "
+                    "('next', 'observation') as a TorchRL replay buffer stores them."
+                )
+            value = data.get(key)
+            if value.shape != (*data.batch_size, dim):
+                raise ValueError(
+                    f"fit data key {key!r} must have shape (*batch, {dim}) with batch "
+                    f"{tuple(data.batch_size)}, got {tuple(value.shape)}."
+                )
+            value = value.reshape(-1, dim).to(self.dtype)
+            if not torch.isfinite(value).all():
+                raise ValueError(
+                    f"fit data key {key!r} contains NaN or inf; drop those transitions first."
+                )
+            values[key] = value
+        if values["observation"].shape[0] < 2:
+            raise ValueError(
+                f"fit needs at least 2 transitions, got {values['observation'].shape[0]}."
+            )
+        inputs = torch.cat([values["observation"], values["action"]], dim=-1)
+        return inputs, values[_NEXT_OBS] - values["observation"]
+
+    def _warm_start(self, inputs, x_mean, x_std, y_mean, y_std):
+        """Copies of the hyper-parameter modules, re-expressed in the new standardisation."""
+        covar = copy.deepcopy(self.covar_module)
+        likelihood = copy.deepcopy(self.likelihood)
+        inducing = None
+        fitted = self.num_data > 0
+        if fitted:
+            ratio = (self.input_std / x_std).squeeze()
+            y_ratio = (self.target_std / y_std) ** 2
+            with torch.no_grad():
+                covar.base_kernel.lengthscale = covar.base_kernel.lengthscale * ratio
+                covar.outputscale = covar.outputscale * y_ratio
+                likelihood.noise = (likelihood.noise * y_ratio.unsqueeze(-1)).clamp_min(
+                    likelihood.noise_covar.raw_noise_constraint.lower_bound + 1e-12
+                )
+        if self.num_inducing is not None:
+            if fitted:
+                raw = self.inducing_points.detach() * self.input_std + self.input_mean
+                inducing = (raw - x_mean) / x_std
+            else:
+                inducing = self._initial_inducing((inputs - x_mean) / x_std)
+        return covar, likelihood, inducing
+
+    def _initial_inducing(self, inputs: Tensor) -> Tensor:
+        """Inducing inputs drawn from the standardised training inputs, ``(D, M, E)``."""
+        n = inputs.shape[0]
+        idx = torch.stack(
+            [torch.randperm(max(n, self.num_inducing))[: self.num_inducing] % n for _ in range(self.obs_dim)]
+        )
+        jitter = 1e-3 * torch.randn(idx.shape + inputs.shape[-1:], dtype=inputs.dtype)
+        return inputs[idx] + jitter * (idx >= n).unsqueeze(-1)
+
+    def _set_data(self, inputs, targets, stats) -> None:
+        for name, value in zip(
+            ("train_inputs", "train_targets", "input_mean", "input_std", "target_mean", "target_std"),
+            (inputs, targets, *stats),
+        ):
+            setattr(self, name, value.detach().clone())
+
+    def _build_posterior(self) -> None:
+        if self.num_data == 0:
+            self.posterior = None
+            return
+        with torch.no_grad():
+            lengthscale = self._normalised_lengthscale().unsqueeze(1)  # (D, 1, E)
+            x = ((self.train_inputs - self.input_mean) / self.input_std) / lengthscale
+            y = ((self.train_targets - self.target_mean) / self.target_std).T
+            outputscale = self.covar_module.outputscale.detach()
+            noise = self.likelihood.noise.detach().squeeze(-1)
+            if self.num_inducing is None:
+                self.posterior = ExactPosterior(x, y, outputscale, noise)
+            else:
+                jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
+                z = self.inducing_points.detach() / lengthscale
+                self.posterior = SparsePosterior(x, y, z, outputscale, noise, jitter)
+
+    def _resize_data_buffers(self, state_dict, prefix, *args) -> None:
+        for name in ("train_inputs", "train_targets"):
+            key = prefix + name
+            if key in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[key], dtype=self.dtype))
+
+    def extra_repr(self) -> str:
+        kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"
+        return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, N={self.num_data}"
+
+
+def _standardisation(inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    tiny = torch.finfo(inputs.dtype).eps ** 0.5
+    return (
+        inputs.mean(0),
+        inputs.std(0).clamp_min(tiny),
+        targets.mean(0),
+        targets.std(0).clamp_min(tiny),
+    )
+
+
+def _maximise_marginal_likelihood(model: _BatchGP, max_iter: int) -> Tensor:
+    """L-BFGS on the summed (per-datum) negative log marginal likelihood of all outputs."""
+    likelihood = model.likelihood
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+    model.train()
+    likelihood.train()
+    params = [p for p in mll.parameters() if p.requires_grad]
+    optimiser = torch.optim.LBFGS(
+        params, lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe"
+    )
+    x, y = model.train_inputs[0], model.train_targets
+
+    def closure():
+        optimiser.zero_grad()
+        loss = -mll(model(x), y).sum()
+        loss.backward()
+        return loss
+
+    size = x.shape[-2] + 1
+    with gpytorch.settings.max_cholesky_size(size), gpytorch.settings.skip_posterior_variances():
+        optimiser.step(closure)
+        with torch.no_grad():
+            return -mll(model(x), y).sum()

@@ -1,0 +1,152 @@
+"""The world model of an imagined rollout: one GP function sample per batch row.
+
+=====================  ========================================================
+symbol (paper)         here
+=====================  ========================================================
+:math:`f_i`            path ``i`` of :attr:`GPWorldModel.paths` (Eq. 7, pathwise)
+:math:`x_{t+1}`        ``observation + f_{path_id}(observation, action)``
+                       (the GP models state deltas, Sec. III-A)
+=====================  ========================================================
+
+Each row of a batch carries a ``"path_id"`` and follows that function sample for the whole
+horizon, so a rollout keeps the time correlations of Eq. 7 and rows can be sub-batched or
+reordered freely (the sample is bound to the id, never to the row position).
+
+Reward is *not* part of this module: :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`
+computes it from the task on the next state, so the same world model serves the penalised
+and the plain objective without being rebuilt.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+_MODES = ("sample", "mean")
+
+
+class GPWorldModel(TensorDictModuleBase):
+    """Next state ``x + f(x, u)`` from a GP dynamics model, per row's function sample.
+
+    Args:
+        gp: a fitted dynamics model with ``obs_dim``, ``action_dim``, ``dtype``,
+            ``predict(obs, act) -> (mean, var)`` and ``sample_paths(P, *, num_features=...)``,
+            e.g. :class:`~torchrl_safetraj.models.gp.GPDynamics`.
+
+    Keyword Args:
+        num_paths: if given, draws that many paths at construction (else call
+            :meth:`resample`, which :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`
+            does on reset).
+        mode: ``"sample"`` (default) evaluates path ``path_id`` of the current draw;
+            ``"mean"`` uses the posterior mean of the delta (deterministic, for debugging
+            and evaluation; ``path_id`` is read but ignored).
+        num_features: forwarded to ``gp.sample_paths`` (``None``: the GP's default).
+        in_keys: observation, action and path-id keys, default
+            ``["observation", "action", "path_id"]``.
+        out_keys: the next-observation key, default ``[("next", "observation")]``.
+
+    Reads ``observation`` ``(*batch, D)``, ``action`` ``(*batch, U)`` and ``path_id``
+    ``(*batch,)`` int64; writes the next observation ``(*batch, D)``. Differentiable in the
+    observation and the action.
+
+    The current draw is a submodule (``paths``), so it moves with ``.to()`` and is saved by
+    ``state_dict()``; to load a saved draw, first :meth:`resample` the same number of paths.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> class ZeroGP(torch.nn.Module):  # a stand-in with the GPDynamics interface
+        ...     obs_dim, action_dim, dtype = 2, 1, torch.float64
+        ...     def predict(self, obs, act):
+        ...         return torch.zeros_like(obs), torch.ones_like(obs)
+        >>> wm = GPWorldModel(ZeroGP(), mode="mean")
+        >>> td = TensorDict(
+        ...     observation=torch.ones(3, 2, dtype=torch.float64),
+        ...     action=torch.zeros(3, 1, dtype=torch.float64),
+        ...     path_id=torch.arange(3),
+        ...     batch_size=[3],
+        ... )
+        >>> wm(td)["next", "observation"]
+        tensor([[1., 1.],
+                [1., 1.],
+                [1., 1.]], dtype=torch.float64)
+    """
+
+    def __init__(
+        self,
+        gp: nn.Module,
+        *,
+        num_paths: int | None = None,
+        mode: Literal["sample", "mean"] = "sample",
+        num_features: int | None = None,
+        in_keys: list[NestedKey] | None = None,
+        out_keys: list[NestedKey] | None = None,
+    ) -> None:
+        super().__init__()
+        if mode not in _MODES:
+            raise ValueError(f"GPWorldModel: mode must be one of {_MODES}, got {mode!r}.")
+        in_keys = ["observation", "action", "path_id"] if in_keys is None else list(in_keys)
+        out_keys = [("next", "observation")] if out_keys is None else list(out_keys)
+        if len(in_keys) != 3 or len(out_keys) != 1:
+            raise ValueError(
+                "GPWorldModel: in_keys must be [observation, action, path_id] and out_keys "
+                f"[next_observation], got in_keys={in_keys}, out_keys={out_keys}."
+            )
+        self.in_keys = in_keys
+        self.out_keys = out_keys
+        self.gp = gp
+        self.mode = mode
+        self.num_features = num_features
+        self.paths: nn.Module | None = None
+        if num_paths is not None:
+            self.resample(num_paths)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The GP's dtype: the one dtype of the imagined pipeline."""
+        return self.gp.dtype
+
+    @property
+    def num_paths(self) -> int | None:
+        """Number of paths in the current draw, ``None`` before the first :meth:`resample`."""
+        return None if self.paths is None else self.paths.num_paths
+
+    def resample(self, num_paths: int) -> nn.Module:
+        """Draws ``num_paths`` fresh function samples and returns them."""
+        if not isinstance(num_paths, int) or num_paths < 1:
+            raise ValueError(
+                f"GPWorldModel.resample: num_paths must be a positive int, got {num_paths!r}."
+            )
+        kwargs = {} if self.num_features is None else {"num_features": self.num_features}
+        self.paths = self.gp.sample_paths(num_paths, **kwargs)
+        return self.paths
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs_key, action_key, path_key = self.in_keys
+        obs = tensordict.get(obs_key)
+        action = tensordict.get(action_key)
+        if self.mode == "mean":
+            delta = self.gp.predict(obs, action)[0]
+        else:
+            if self.paths is None:
+                raise RuntimeError(
+                    "GPWorldModel: no function samples drawn yet; call resample(num_paths) "
+                    "(PathwiseModelEnv does so on reset)."
+                )
+            path_id = tensordict.get(path_key)
+            batch = obs.shape[:-1]
+            delta = self.paths(
+                obs.reshape(-1, obs.shape[-1]),
+                action.reshape(-1, action.shape[-1]),
+                path_id.reshape(-1),
+            ).reshape(*batch, -1)
+        tensordict.set(self.out_keys[0], obs + delta)
+        return tensordict
+
+
+__all__ = ["GPWorldModel"]
