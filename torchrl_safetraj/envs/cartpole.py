@@ -44,7 +44,8 @@ class CartPoleSwingUpEnv(gym.Env):
 
     Reward, penalty and violation are evaluated on the true next state (the observation noise
     only corrupts what the agent sees). ``info`` holds ``"task_reward"`` (``r``, float),
-    ``"violation"`` (bool) and ``"cost"`` (1.0 on violation, else 0.0).
+    ``"violation"`` (bool) and ``"cost"`` (1.0 on violation, else 0.0), as numpy scalars so
+    that TorchRL's ``default_info_dict_reader`` can read them into a ``GymEnv``'s output.
 
     Args:
         cart_mass: cart mass ``M`` in kg.
@@ -67,7 +68,7 @@ class CartPoleSwingUpEnv(gym.Env):
         >>> env = CartPoleSwingUpEnv(friction=0.2)
         >>> obs, info = env.reset(seed=0, options={"state": [0.0, 3.14159, 0.0, 0.0]})
         >>> obs, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
-        >>> round(reward, 4), terminated, truncated, info["violation"]
+        >>> round(reward, 4), terminated, truncated, bool(info["violation"])
         (1.0, False, False, False)
     """
 
@@ -164,7 +165,11 @@ class CartPoleSwingUpEnv(gym.Env):
         )
         violation = bool(self.task.violation(state)[0])
         truncated = self._steps >= self.task.horizon
-        info = {"task_reward": task_reward, "violation": violation, "cost": float(violation)}
+        info = {  # numpy scalars: TorchRL's info-dict readers need a ``dtype``
+            "task_reward": np.float64(task_reward),
+            "violation": np.bool_(violation),
+            "cost": np.float64(violation),
+        }
         return self._observe(), reward, violation, truncated, info
 
     def render(self) -> np.ndarray | None:
