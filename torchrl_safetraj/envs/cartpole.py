@@ -158,11 +158,7 @@ class CartPoleSwingUpEnv(gym.Env):
 
         state = torch.from_numpy(self._state)
         task_reward = float(self.task.reward(state)[0])
-        reward = (
-            task_reward + float(self.task.penalty(state)[0])
-            if self.include_penalty
-            else task_reward
-        )
+        reward = float(self.task.total_reward(state)[0]) if self.include_penalty else task_reward
         violation = bool(self.task.violation(state)[0])
         truncated = self._steps >= self.task.horizon
         info = {  # numpy scalars: TorchRL's info-dict readers need a ``dtype``
