@@ -1,0 +1,138 @@
+"""GPDynamics: fitting (Eq. 4), prediction (Eqs. 5-6), state and input validation."""
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_safetraj.models import GPDynamics
+
+from .conftest import toy_transitions
+
+
+def test_predict_interpolates_training_targets(exact_gp, toy_data):
+    mean, var = exact_gp.predict(toy_data["observation"], toy_data["action"])
+    delta = toy_data["next", "observation"] - toy_data["observation"]
+    residual = (mean - delta).pow(2).mean(0).sqrt()
+    # the data carry noise of std 0.05; a good fit leaves residuals of about that size
+    assert (residual < 0.08).all() and (residual > 0.02).all(), residual
+    assert (exact_gp.noise.sqrt() - 0.05).abs().max() < 0.025, exact_gp.noise.sqrt()
+    assert mean.shape == var.shape == (60, 2) and (var > 0).all()
+
+
+def test_predict_batch_shape_and_gradient(exact_gp):
+    obs = torch.randn(3, 4, 2, dtype=torch.float64, requires_grad=True)
+    act = torch.randn(3, 4, 1, dtype=torch.float64)
+    mean, var = exact_gp.predict(obs, act)
+    assert mean.shape == var.shape == (3, 4, 2)
+    mean.sum().backward()
+    assert torch.isfinite(obs.grad).all() and obs.grad.abs().sum() > 0
+
+
+def test_fit_recovers_known_lengthscales():
+    """Data drawn from a GP with length-scales (0.6, 2.5): the fit must find them."""
+    torch.manual_seed(0)
+    n, true_ls = 300, torch.tensor([0.6, 2.5], dtype=torch.float64)
+    z = 6.0 * torch.rand(n, 2, dtype=torch.float64) - 3.0
+    a = z / true_ls
+    gram = torch.exp(-0.5 * torch.cdist(a, a).pow(2)) + 1e-8 * torch.eye(n, dtype=torch.float64)
+    f = torch.linalg.cholesky(gram) @ torch.randn(n, dtype=torch.float64)
+    y = f + 0.01 * torch.randn(n, dtype=torch.float64)
+    obs, act = z[:, :1], z[:, 1:]
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): obs + y[:, None]}, [n])
+    fitted = GPDynamics(1, 1).fit(data).lengthscale[0]
+    assert ((fitted - true_ls).abs() / true_ls).max() < 0.2, fitted
+
+
+def test_refit_warm_starts_and_matches_a_cold_fit():
+    data = toy_transitions(80, seed=3)
+    torch.manual_seed(0)
+    warm = GPDynamics(2, 1).fit(data[:40]).fit(data)
+    cold = GPDynamics(2, 1).fit(data)
+    obs, act = data["observation"][:10], data["action"][:10]
+    assert torch.allclose(warm.predict(obs, act)[0], cold.predict(obs, act)[0], atol=5e-3)
+    assert warm.num_data == 80
+
+
+def test_sparse_gp_approaches_exact_gp_with_enough_inducing_points():
+    data = toy_transitions(100, seed=2)
+    torch.manual_seed(0)
+    exact = GPDynamics(2, 1).fit(data)
+    sparse = GPDynamics(2, 1, num_inducing=40).fit(data)
+    obs, act = data["observation"], data["action"]
+    exact_mean, exact_var = exact.predict(obs, act)
+    sparse_mean, sparse_var = sparse.predict(obs, act)
+    assert (sparse_mean - exact_mean).abs().max() < 0.02
+    assert sparse.inducing_points.shape == (2, 40, 3)
+
+
+@pytest.mark.parametrize("num_inducing", [None, 10])
+def test_state_dict_round_trip_into_a_fresh_model(num_inducing, toy_data):
+    torch.manual_seed(0)
+    gp = GPDynamics(2, 1, num_inducing=num_inducing).fit(toy_data)
+    fresh = GPDynamics(2, 1, num_inducing=num_inducing)
+    fresh.load_state_dict(gp.state_dict())
+    obs, act = toy_data["observation"][:5], toy_data["action"][:5]
+    for a, b in zip(gp.predict(obs, act), fresh.predict(obs, act)):
+        assert torch.equal(a, b)
+    gen = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    pid = torch.arange(5)
+    assert torch.equal(
+        gp.sample_paths(5, generator=gen())(obs, act, pid),
+        fresh.sample_paths(5, generator=gen())(obs, act, pid),
+    )
+
+
+def _bad(data, key, value):
+    data = data.clone()
+    data.set(key, value)
+    return data
+
+
+@pytest.mark.parametrize(
+    "make_bad, error, match",
+    [
+        (lambda d: d.exclude("action"), ValueError, "missing the key 'action'"),
+        (lambda d: d.exclude(("next", "observation")), ValueError, r"missing the key \('next', 'observation'\)"),
+        (
+            lambda d: _bad(d, "observation", torch.full_like(d["observation"], float("nan"))),
+            ValueError,
+            "'observation' contains NaN or inf",
+        ),
+        (
+            lambda d: _bad(d, ("next", "observation"), torch.full_like(d["observation"], float("inf"))),
+            ValueError,
+            r"\('next', 'observation'\) contains NaN or inf",
+        ),
+        (
+            lambda d: TensorDict({**d.to_dict(), "action": torch.zeros(60, 2)}, [60]),
+            ValueError,
+            r"'action' must have shape \(\*batch, 1\)",
+        ),
+        (lambda d: d[:1], ValueError, "at least 2 transitions, got 1"),
+        (lambda d: d["observation"], ValueError, "expects a TensorDict"),
+    ],
+)
+def test_bad_fit_data_raises_and_leaves_the_model_unchanged(exact_gp, toy_data, make_bad, error, match):
+    gp = copy.deepcopy(exact_gp)
+    before = {k: v.clone() for k, v in gp.state_dict().items()}
+    with pytest.raises(error, match=match):
+        gp.fit(make_bad(toy_data))
+    after = gp.state_dict()
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_unfitted_model_and_bad_arguments():
+    with pytest.raises(RuntimeError, match="not fitted yet: call fit"):
+        GPDynamics(2, 1).sample_paths(3)
+    with pytest.raises(ValueError, match="num_inducing must be a positive integer"):
+        GPDynamics(2, 1, num_inducing=0)
+
+
+def test_predict_rejects_mismatched_inputs(exact_gp):
+    with pytest.raises(ValueError, match=r"observation must be \(\*batch, 2\)"):
+        exact_gp.predict(torch.zeros(3, 3), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="batch shapes differ"):
+        exact_gp.predict(torch.zeros(3, 2), torch.zeros(4, 1))
