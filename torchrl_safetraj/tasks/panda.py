@@ -94,8 +94,9 @@ def end_effector_position(obs: Tensor) -> Tensor:
     """Forward kinematics: the ``panda_grasptarget`` position in the robot base frame.
 
     The chain is read from the same URDF file PyBullet loads and cached per (dtype, device).
-    Differentiable in the joint positions (first order; pytorch-kinematics supplies an
-    analytical Jacobian backward, so double backward is not supported).
+    Differentiable in the joint positions, to first order: pytorch-kinematics backpropagates
+    through an analytical Jacobian (about 2x faster than autograd here), so a second
+    derivative (``create_graph=True``) raises rather than being computed.
 
     Args:
         obs: Panda states ``[q, q̇]``, shape ``(*batch, 14)``; only ``q`` is used.
