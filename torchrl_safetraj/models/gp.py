@@ -240,7 +240,6 @@ class GPDynamics(nn.Module):
             num_paths=num_paths,
             num_features=num_features,
             shared_basis=shared_basis,
-            obs_dim=self.obs_dim,
             action_dim=self.action_dim,
             generator=generator,
         )

@@ -60,35 +60,34 @@ def orthogonal_gaussian(
 class _PathEvaluation(torch.autograd.Function):
     """``delta = target_mean + prior(z) + update(z)`` with a recomputing backward.
 
-    Only ``z`` receives a gradient. The backward recomputes the features and the kernel row
-    instead of saving them, so a long rollout keeps ``O(B E)`` per step, not ``O(B D (F + S))``.
+    Only ``z`` receives a gradient. The backward recomputes the kernel row instead of saving
+    it, so a long rollout keeps ``O(B D F)`` per step (the feature phases), not ``O(B D S)``.
     """
 
     @staticmethod
-    def forward(ctx, z, path_id, paths):  # noqa: D401 - autograd signature
-        prior_w, update_w = paths._gather_weights(path_id)
+    def forward(ctx, z, path_id, paths):
+        prior_w = paths.prior_weights.index_select(0, path_id)  # (B, D*F)
+        update_w = paths.update_weights.index_select(1, path_id)  # (D, B, S)
         arg = paths._phase(z, path_id)
-        out = (prior_w * torch.cos(arg)).sum(-1)
-        a, kernel = paths._kernel_row(z)
-        out = out + (kernel * update_w).sum(-1).transpose(0, 1) + paths.target_mean
+        prior = torch.cos(arg).mul_(prior_w).view(z.shape[0], paths.obs_dim, -1).sum(-1)
+        _, kernel = paths._kernel_row(z)
         ctx.paths = paths
-        ctx.save_for_backward(z, path_id)
-        return out
+        ctx.save_for_backward(z, path_id, arg)
+        return prior.add_((kernel.mul_(update_w)).sum(-1).T).add_(paths.target_mean)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        z, path_id = ctx.saved_tensors
+        z, path_id, arg = ctx.saved_tensors
         paths = ctx.paths
-        prior_w, update_w = paths._gather_weights(path_id)
-        arg = paths._phase(z, path_id)
-        grad_arg = -(grad_out.unsqueeze(-1) * prior_w * torch.sin(arg))
-        grad_z = paths._phase_backward(grad_arg, path_id)
+        prior_w = paths.prior_weights.index_select(0, path_id).view(*grad_out.shape, -1)
+        grad_arg = torch.sin(arg).view_as(prior_w).mul_(prior_w).mul_(grad_out.unsqueeze(-1))
+        grad_z = paths._phase_backward(grad_arg.flatten(1).neg_(), path_id)
         a, kernel = paths._kernel_row(z)
-        weighted = kernel * update_w * grad_out.transpose(0, 1).unsqueeze(-1)  # (D, B, S)
-        grad_a = weighted @ paths.support - a * weighted.sum(-1, keepdim=True)
-        grad_z = grad_z + torch.einsum("dbe,de->be", grad_a, paths.input_scale)
-        return grad_z, None, None
+        update_w = paths.update_weights.index_select(1, path_id)
+        weighted = kernel.mul_(update_w).mul_(grad_out.T.unsqueeze(-1))  # (D, B, S)
+        grad_a = (weighted @ paths.support).sub_(a * weighted.sum(-1, keepdim=True))
+        return grad_z + torch.einsum("dbe,de->be", grad_a, paths.input_scale), None, None
 
 
 class GPSamplePaths(nn.Module):
@@ -102,12 +101,11 @@ class GPSamplePaths(nn.Module):
         input_scale: ``1 / (input_std * lengthscale)``, ``(D, E)``.
         input_shift: ``input_mean * input_scale``, ``(D, E)``.
         support: data or inducing inputs in normalised units, ``(D, S, E)``.
-        update_weights: ``target_std * sigma_f^2 * v``, ``(P, D, S)``.
-        frequencies: raw-input frequencies, ``(P, D, F, E)``, or ``(1, D, F, E)`` if shared.
-        phases: ``(P, D, F)`` (or ``(1, D, F)``).
-        prior_weights: ``target_std * sqrt(2 sigma_f^2 / F) * w``, ``(P, D, F)``.
+        update_weights: ``target_std * sigma_f^2 * v``, ``(D, P, S)``.
+        frequencies: raw-input frequencies, ``(E, P, D * F)``, or ``(E, 1, D * F)`` if shared.
+        phases: ``(P, D * F)`` (or ``(1, D * F)``).
+        prior_weights: ``target_std * sqrt(2 sigma_f^2 / F) * w``, ``(P, D * F)``.
         target_mean: ``(D,)``.
-        obs_dim: ``D``.
         action_dim: ``U``.
     """
 
@@ -122,33 +120,31 @@ class GPSamplePaths(nn.Module):
         phases: Tensor,
         prior_weights: Tensor,
         target_mean: Tensor,
-        obs_dim: int,
         action_dim: int,
     ):
         super().__init__()
-        self.obs_dim = obs_dim
+        self.obs_dim = target_mean.shape[0]
         self.action_dim = action_dim
-        self.num_paths = update_weights.shape[0]
-        self.shared_basis = frequencies.shape[0] == 1 and self.num_paths > 1
+        self.num_paths = update_weights.shape[1]
+        self.num_features = prior_weights.shape[-1] // self.obs_dim
+        self.shared_basis = frequencies.shape[1] == 1 and self.num_paths > 1
         for name, value in (
             ("input_scale", input_scale),
             ("input_shift", input_shift),
             ("support", support),
+            ("support_t", support.transpose(-1, -2).contiguous()),
+            ("support_half_sq", -0.5 * support.pow(2).sum(-1).unsqueeze(-2)),
             ("update_weights", update_weights),
             ("frequencies", frequencies),
             ("phases", phases),
             ("prior_weights", prior_weights),
             ("target_mean", target_mean),
         ):
-            self.register_buffer(name, value)
+            self.register_buffer(name, value.contiguous())
 
     @property
     def dtype(self) -> torch.dtype:
         return self.support.dtype
-
-    @property
-    def num_features(self) -> int:
-        return self.prior_weights.shape[-1]
 
     def forward(self, observation: Tensor, action: Tensor, path_id: Tensor) -> Tensor:
         """Evaluates the sampled deltas.
@@ -176,33 +172,29 @@ class GPSamplePaths(nn.Module):
             ) from err
 
     # -- pieces shared by the forward and the recomputing backward ------------------
-    def _gather_weights(self, path_id: Tensor) -> tuple[Tensor, Tensor]:
-        prior_w = self.prior_weights.index_select(0, path_id)  # (B, D, F)
-        update_w = self.update_weights.index_select(0, path_id).transpose(0, 1)  # (D, B, S)
-        return prior_w, update_w
-
     def _phase(self, z: Tensor, path_id: Tensor) -> Tensor:
-        """``omega . z + b`` for each row's path, ``(B, D, F)``."""
+        """``omega . z + b`` for each row's path, ``(B, D * F)``."""
         if self.shared_basis:
-            freq = self.frequencies[0]  # (D, F, E)
-            arg = (z @ freq.reshape(-1, freq.shape[-1]).T).view(z.shape[0], *freq.shape[:2])
-            return arg + self.phases[0]
-        freq = self.frequencies.index_select(0, path_id)  # (B, D, F, E)
-        arg = (freq.flatten(1, 2) @ z.unsqueeze(-1)).view(freq.shape[:3])
-        return arg + self.phases.index_select(0, path_id)
+            return torch.addmm(self.phases, z, self.frequencies[:, 0])
+        freq = self.frequencies.index_select(1, path_id)  # (E, B, D*F)
+        arg = self.phases.index_select(0, path_id)
+        for e in range(freq.shape[0]):
+            arg.addcmul_(freq[e], z[:, e : e + 1])
+        return arg
 
     def _phase_backward(self, grad_arg: Tensor, path_id: Tensor) -> Tensor:
-        """Vector-Jacobian product of :meth:`_phase` with respect to ``z``."""
+        """Vector-Jacobian product of :meth:`_phase` with respect to ``z``, ``(B, E)``."""
         if self.shared_basis:
-            freq = self.frequencies[0]
-            return grad_arg.flatten(1) @ freq.reshape(-1, freq.shape[-1])
-        freq = self.frequencies.index_select(0, path_id)
-        return (grad_arg.flatten(1).unsqueeze(1) @ freq.flatten(1, 2)).squeeze(1)
+            return grad_arg @ self.frequencies[:, 0].T
+        freq = self.frequencies.index_select(1, path_id)
+        return (freq * grad_arg).sum(-1).T
 
     def _kernel_row(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        """Normalised inputs ``(D, B, E)`` and ``exp(-||a - X||^2 / 2)``, ``(D, B, S)``."""
+        """Normalised inputs ``a``, ``(D, B, E)``, and ``exp(-||a - X||^2 / 2)``, ``(D, B, S)``."""
         a = z.unsqueeze(0) * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)
-        return a, torch.exp(-0.5 * squared_distance(a, self.support))
+        log_k = torch.baddbmm(self.support_half_sq, a, self.support_t)  # a.X - |X|^2 / 2
+        log_k.sub_(0.5 * a.pow(2).sum(-1, keepdim=True)).clamp_max_(0.0)
+        return a, log_k.exp_()
 
     def _check_inputs(self, observation: Tensor, action: Tensor, path_id: Tensor) -> None:
         if observation.dim() != 2 or observation.shape[-1] != self.obs_dim:
@@ -228,6 +220,7 @@ class GPSamplePaths(nn.Module):
             )
 
 
+
 def draw_paths(
     *,
     posterior: nn.Module,
@@ -239,7 +232,6 @@ def draw_paths(
     num_paths: int,
     num_features: int,
     shared_basis: bool,
-    obs_dim: int,
     action_dim: int,
     generator: torch.Generator | None = None,
 ) -> GPSamplePaths:
@@ -255,7 +247,6 @@ def draw_paths(
         num_paths: ``P``.
         num_features: random Fourier features per output and path, ``F``.
         shared_basis: one frequency basis for all paths instead of one per path.
-        obs_dim: ``D``.
         action_dim: ``U``.
         generator: optional random generator.
 
@@ -277,16 +268,17 @@ def draw_paths(
 
     input_scale = 1.0 / (input_std * lengthscale)  # (D, E)
     input_shift = input_mean * input_scale
+    frequencies = omega * input_scale[None, :, None, :]  # (P, D, F, E) on raw inputs
+    phase = phase - (omega * input_shift[None, :, None, :]).sum(-1)
     return GPSamplePaths(
         input_scale=input_scale,
         input_shift=input_shift,
         support=support,
-        update_weights=v.permute(2, 0, 1) * (target_std * posterior.outputscale)[:, None],
-        frequencies=omega * input_scale[None, :, None, :],
-        phases=phase - (omega * input_shift[None, :, None, :]).sum(-1),
-        prior_weights=weights * (target_std * amplitude)[:, None],
+        update_weights=v.permute(0, 2, 1) * (target_std * posterior.outputscale)[:, None, None],
+        frequencies=frequencies.permute(3, 0, 1, 2).flatten(2),
+        phases=phase.flatten(1),
+        prior_weights=(weights * (target_std * amplitude)[:, None]).flatten(1),
         target_mean=target_mean,
-        obs_dim=obs_dim,
         action_dim=action_dim,
     )
 
