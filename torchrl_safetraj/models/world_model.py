@@ -45,7 +45,11 @@ class GPWorldModel(TensorDictModuleBase):
         mode: ``"sample"`` (default) evaluates path ``path_id`` of the current draw;
             ``"mean"`` uses the posterior mean of the delta (deterministic, for debugging
             and evaluation; ``path_id`` is read but ignored).
-        num_features: forwarded to ``gp.sample_paths`` (``None``: the GP's default).
+        num_features: random features per path, forwarded to ``gp.sample_paths``
+            (``None``: the GP's default).
+        shared_basis: forwarded to ``gp.sample_paths`` (one frequency basis for all paths).
+        dtype: the pipeline dtype (default: the GP's). Paths are drawn in it, and in
+            ``"mean"`` mode the GP's mean is cast to it.
         in_keys: observation, action and path-id keys, default
             ``["observation", "action", "path_id"]``.
         out_keys: the next-observation key, default ``[("next", "observation")]``.
@@ -60,21 +64,21 @@ class GPWorldModel(TensorDictModuleBase):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> class ZeroGP(torch.nn.Module):  # a stand-in with the GPDynamics interface
-        ...     obs_dim, action_dim, dtype = 2, 1, torch.float64
-        ...     def predict(self, obs, act):
-        ...         return torch.zeros_like(obs), torch.ones_like(obs)
-        >>> wm = GPWorldModel(ZeroGP(), mode="mean")
-        >>> td = TensorDict(
-        ...     observation=torch.ones(3, 2, dtype=torch.float64),
-        ...     action=torch.zeros(3, 1, dtype=torch.float64),
-        ...     path_id=torch.arange(3),
-        ...     batch_size=[3],
-        ... )
-        >>> wm(td)["next", "observation"]
-        tensor([[1., 1.],
-                [1., 1.],
-                [1., 1.]], dtype=torch.float64)
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> _ = torch.manual_seed(0)
+        >>> obs = torch.randn(30, 2, dtype=torch.float64)
+        >>> act = torch.randn(30, 1, dtype=torch.float64)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[30])
+        >>> noise = 0.01 * torch.randn(30, 2, dtype=torch.float64)
+        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.1 * act + noise
+        >>> wm = GPWorldModel(GPDynamics(2, 1).fit(data), num_paths=4)
+        >>> td = TensorDict(observation=obs[:4], action=act[:4], path_id=torch.arange(4),
+        ...                 batch_size=[4])
+        >>> wm(td)["next", "observation"].shape
+        torch.Size([4, 2])
+        >>> again = wm(td.clone())["next", "observation"]  # a path is a fixed function
+        >>> bool((again == td["next", "observation"]).all())
+        True
     """
 
     def __init__(
@@ -84,6 +88,8 @@ class GPWorldModel(TensorDictModuleBase):
         num_paths: int | None = None,
         mode: Literal["sample", "mean"] = "sample",
         num_features: int | None = None,
+        shared_basis: bool = False,
+        dtype: torch.dtype | None = None,
         in_keys: list[NestedKey] | None = None,
         out_keys: list[NestedKey] | None = None,
     ) -> None:
@@ -102,14 +108,16 @@ class GPWorldModel(TensorDictModuleBase):
         self.gp = gp
         self.mode = mode
         self.num_features = num_features
+        self.shared_basis = shared_basis
+        self._dtype = dtype
         self.paths: nn.Module | None = None
         if num_paths is not None:
             self.resample(num_paths)
 
     @property
     def dtype(self) -> torch.dtype:
-        """The GP's dtype: the one dtype of the imagined pipeline."""
-        return self.gp.dtype
+        """The one dtype of the imagined pipeline (the GP's unless given)."""
+        return self.gp.dtype if self._dtype is None else self._dtype
 
     @property
     def num_paths(self) -> int | None:
@@ -123,7 +131,9 @@ class GPWorldModel(TensorDictModuleBase):
                 f"GPWorldModel.resample: num_paths must be a positive int, got {num_paths!r}."
             )
         kwargs = {} if self.num_features is None else {"num_features": self.num_features}
-        self.paths = self.gp.sample_paths(num_paths, **kwargs)
+        self.paths = self.gp.sample_paths(
+            num_paths, shared_basis=self.shared_basis, dtype=self.dtype, **kwargs
+        )
         return self.paths
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -131,7 +141,7 @@ class GPWorldModel(TensorDictModuleBase):
         obs = tensordict.get(obs_key)
         action = tensordict.get(action_key)
         if self.mode == "mean":
-            delta = self.gp.predict(obs, action)[0]
+            delta = self.gp.predict(obs, action)[0].to(obs.dtype)
         else:
             if self.paths is None:
                 raise RuntimeError(

@@ -1,0 +1,137 @@
+"""PathwiseModelEnv against the linear TEST MOCK GP of tests/conftest.py (known dynamics)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_safetraj.envs.model_env import PathwiseModelEnv
+from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.transforms.safety import SafetyRejection
+
+P = 3
+OFFSETS = [
+    torch.tensor([[0.0, 0.0], [0.01, 0.0], [-0.02, 0.0]], dtype=torch.float64),
+    torch.tensor([[0.1, 0.0], [0.1, 0.0], [0.1, 0.0]], dtype=torch.float64),
+]
+
+
+@pytest.fixture
+def env(make_linear_gp, box_task):
+    return PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
+
+
+def constant_policy(value: float, env: PathwiseModelEnv) -> TensorDictModule:
+    def act(obs):
+        return torch.full((*obs.shape[:-1], 1), value, dtype=obs.dtype)
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
+
+
+def test_check_env_specs(env):
+    check_env_specs(env)
+
+
+def test_check_env_specs_transformed(env, box_task):
+    check_env_specs(TransformedEnv(env, SafetyRejection(box_task.violation)))
+
+
+def test_specs_follow_task_and_world_model_dtype(env, box_task):
+    assert env.batch_size == (P,)
+    assert env.observation_spec["observation"].shape == (P, 2)
+    assert env.observation_spec["observation"].dtype == torch.float64
+    assert env.action_spec.dtype == torch.float64
+    torch.testing.assert_close(env.action_spec.space.low, torch.full((P, 1), -1.0).double())
+    assert set(env.state_spec.keys()) == {"observation", "path_id"}
+    assert env.state_spec["path_id"].dtype == torch.int64
+
+
+def test_step_matches_closed_form_and_rewards_next_state(env, box_task):
+    x0 = torch.tensor([[0.1, 1.0], [0.0, -1.0], [0.2, 0.5]], dtype=torch.float64)
+    start = env.reset(TensorDict(observation=x0, batch_size=[P]))
+    start["action"] = torch.tensor([[1.0], [0.0], [-1.0]], dtype=torch.float64)
+    out = env.step(start)["next"]
+    # draw 1 was used on reset: offsets OFFSETS[1]
+    x1 = x0[:, :1] + 0.1 * x0[:, 1:] + 0.1
+    v1 = x0[:, 1:] + 0.1 * start["action"]
+    expected = torch.cat([x1, v1], -1)
+    torch.testing.assert_close(out["observation"], expected)
+    torch.testing.assert_close(out["reward"], box_task.total_reward(expected))
+    assert torch.equal(out["path_id"], torch.arange(P))
+
+
+def test_reward_without_penalty_and_scoped_override(make_linear_gp, box_task):
+    env = PathwiseModelEnv(
+        GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P, include_penalty=False
+    )
+    x0 = torch.tensor([[0.45, 0.0]] * P, dtype=torch.float64)  # inside the penalty bump
+    start = env.reset(TensorDict(observation=x0, batch_size=[P]))
+    policy = constant_policy(0.0, env)
+    plain = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
+    nxt = plain["next", "observation"]
+    torch.testing.assert_close(plain["next", "reward"], box_task.reward(nxt))
+    with env.penalty(True):
+        penalised = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
+    assert env.include_penalty is False
+    torch.testing.assert_close(penalised["next", "reward"], box_task.total_reward(nxt))
+    assert bool((penalised["next", "reward"] < plain["next", "reward"] - 0.1).all())
+
+
+def test_reset_draws_initial_states_and_fresh_paths(env, make_linear_gp, box_task):
+    gp = env.world_model.gp
+    draws = gp.draws
+    td = env.reset()
+    assert gp.draws == draws + 1
+    assert td["observation"].shape == (P, 2)
+    assert td["observation"].dtype == torch.float64
+    assert bool((td["observation"].abs() < 0.1).all())  # p(x0) = N(0, 0.01^2)
+    assert torch.equal(td["path_id"], torch.arange(P))
+
+
+def test_transformed_reset_keeps_callers_start_states(env, box_task):
+    tenv = TransformedEnv(env, SafetyRejection(box_task.violation))
+    x0 = torch.tensor([[0.1, 0.2], [0.3, 0.4], [0.6, 0.0]], dtype=torch.float64)
+    td = tenv.reset(TensorDict(observation=x0, batch_size=[P]))
+    torch.testing.assert_close(td["observation"], x0)
+    assert td["violated"].squeeze(-1).tolist() == [False, False, True]
+
+
+def test_fixed_paths_when_not_resampling(make_linear_gp, box_task):
+    gp = make_linear_gp(OFFSETS)
+    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P, resample_on_reset=False)
+    assert gp.draws == 1  # drawn once at construction
+    env.reset()
+    env.reset()
+    assert gp.draws == 1
+
+
+def test_partial_reset_keeps_paths(env):
+    td = env.reset()
+    draws = env.world_model.gp.draws
+    td["_reset"] = torch.tensor([[True], [False], [False]])
+    env.reset(td)
+    assert env.world_model.gp.draws == draws
+
+
+def test_bad_start_shape_raises(env):
+    bad = TensorDict(observation=torch.zeros(P, 5, dtype=torch.float64), batch_size=[P])
+    with pytest.raises(
+        ValueError, match=r"'observation' must have shape .* \(3, 2\), got \(3, 5\)"
+    ):
+        env.reset(bad)
+
+
+def test_mismatched_task_raises(make_linear_gp, box_task):
+    wm = GPWorldModel(make_linear_gp(OFFSETS))
+    wm.gp.obs_dim = 4
+    with pytest.raises(ValueError, match="obs_dim=4 but task 'box' has obs_dim=2"):
+        PathwiseModelEnv(wm, task=box_task, num_paths=P)
+
+
+def test_bad_num_paths_raises(make_linear_gp, box_task):
+    with pytest.raises(ValueError, match="num_paths must be a positive int, got 0"):
+        PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=0)

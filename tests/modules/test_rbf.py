@@ -1,0 +1,148 @@
+"""RBFPolicy (Eq. 9) and PILCO's saturation, against independent loop references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_safetraj.modules.rbf import RBFPolicy, saturate
+from torchrl_safetraj.tasks import get_task
+
+F64 = torch.float64
+
+
+@torch.no_grad()
+def reference(policy: RBFPolicy, obs: torch.Tensor) -> torch.Tensor:
+    """Eq. 9 written out with loops: one RBF network per action dimension, then g."""
+    phi = obs if policy.features is None else policy.features(obs)
+    out = torch.empty(obs.shape[0], policy.action_dim, dtype=obs.dtype)
+    for b in range(obs.shape[0]):
+        for u in range(policy.action_dim):
+            z = 0.0
+            for i in range(policy.num_centers):
+                d = (phi[b] - policy.centers[u, i]) / policy.lengthscale[u]
+                z = z + policy.weights[u, i] * torch.exp(-0.5 * (d * d).sum())
+            sat = (9 * math.sin(z) + math.sin(3 * z)) / 8
+            out[b, u] = policy.action_loc[u] + policy.action_scale[u] * sat
+    return out
+
+
+def make_policy(**kwargs) -> RBFPolicy:
+    torch.manual_seed(0)
+    policy = RBFPolicy(3, 2, num_centers=5, low=[-2.0, 0.0], high=[2.0, 1.0], **kwargs).double()
+    with torch.no_grad():
+        policy.weights.normal_(0.0, 2.0)
+        policy.raw_lengthscale.uniform_(-1.0, 1.0)
+    return policy
+
+
+def test_matches_loop_reference():
+    policy = make_policy()
+    obs = torch.randn(4, 3, dtype=F64)
+    torch.testing.assert_close(policy(obs), reference(policy, obs))
+
+
+def test_matches_loop_reference_with_features():
+    policy = make_policy(features=lambda x: torch.cat([x, torch.sin(x[..., :1])], -1))
+    assert policy.centers.shape == (2, 5, 4)
+    obs = torch.randn(4, 3, dtype=F64)
+    torch.testing.assert_close(policy(obs), reference(policy, obs))
+
+
+def test_batch_shapes_and_bounds():
+    policy = make_policy()
+    obs = 50 * torch.randn(6, 7, 3, dtype=F64)
+    action = policy(obs)
+    assert action.shape == (6, 7, 2) and action.dtype == F64
+    assert (action[..., 0].abs() <= 2.0).all()
+    assert ((action[..., 1] >= 0.0) & (action[..., 1] <= 1.0)).all()
+    torch.testing.assert_close(action[2, 3], policy(obs[2, 3]))
+
+
+def test_one_network_per_action_dimension():
+    policy = make_policy()
+    obs = torch.randn(4, 3, dtype=F64)
+    before = policy(obs)
+    with torch.no_grad():
+        policy.weights[0].mul_(3.0)
+        policy.centers[0].add_(1.0)
+        policy.raw_lengthscale[0].add_(0.5)
+    after = policy(obs)
+    assert not torch.allclose(after[:, 0], before[:, 0])
+    torch.testing.assert_close(after[:, 1], before[:, 1])
+
+
+def test_saturation_is_pilcos():
+    z = torch.linspace(-math.pi / 2, math.pi / 2, 2001, dtype=F64)
+    s = saturate(z)
+    torch.testing.assert_close(s[[0, -1]], torch.tensor([-1.0, 1.0], dtype=F64))
+    assert (s.diff() > 0).all()  # monotone between the saturation points
+    wide = torch.linspace(-20, 20, 40001, dtype=F64)
+    assert saturate(wide).abs().max() <= 1.0 + 1e-12
+    zz = torch.tensor([math.pi / 2], dtype=F64, requires_grad=True)
+    (grad,) = torch.autograd.grad(saturate(zz).sum(), zz)
+    assert abs(float(grad)) < 1e-12  # flat at the bound: a smooth saturation
+    torch.testing.assert_close(
+        saturate(torch.tensor(0.3, dtype=F64)),
+        torch.tensor((9 * math.sin(0.3) + math.sin(0.9)) / 8, dtype=F64),
+    )
+
+
+def test_gradcheck_in_observation_and_parameters():
+    policy = make_policy()
+    names = [n for n, _ in policy.named_parameters()]
+    params = tuple(p.detach().clone().requires_grad_() for p in policy.parameters())
+    obs = torch.randn(3, 3, dtype=F64, requires_grad=True)
+
+    def fn(obs, *params):
+        return torch.func.functional_call(policy, dict(zip(names, params, strict=True)), (obs,))
+
+    assert torch.autograd.gradcheck(fn, (obs, *params))
+
+
+def test_lengthscale_is_positive():
+    policy = make_policy()
+    with torch.no_grad():
+        policy.raw_lengthscale.fill_(-30.0)
+    assert (policy.lengthscale > 0).all()
+
+
+def test_for_task_uses_features_bounds_and_initial_states():
+    task = get_task("cartpole")
+    torch.manual_seed(1)
+    policy = RBFPolicy.for_task(task, num_centers=50)
+    assert policy.centers.shape == (1, 50, 5)  # [x, sin, cos, xdot, thetadot]
+    torch.testing.assert_close(policy.action_loc, torch.zeros(1))
+    torch.testing.assert_close(policy.action_scale, torch.full((1,), 10.0))
+    c = policy.centers.detach()[0]
+    torch.testing.assert_close(c[:, 1] ** 2 + c[:, 2] ** 2, torch.ones(50))  # features' image
+    # x0 ~ N(0, 0.1^2 I): theta near 0 (cos near 1), all coordinates within 5 sigma
+    assert (c[:, 2] > math.cos(0.5)).all() and (c[:, [0, 3, 4]].abs() < 0.5).all()
+    assert c[:, 0].std() > 0.03  # drawn, not all at the mean
+    action = policy(torch.zeros(2, 4))
+    assert action.shape == (2, 1)
+
+
+def test_in_a_tensordict_module_and_state_dict():
+    policy = make_policy()
+    actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+    td = actor(TensorDict(observation=torch.randn(4, 3, dtype=F64), batch_size=[4]))
+    assert td["action"].shape == (4, 2)
+    clone = RBFPolicy(3, 2, num_centers=5, low=[-2.0, 0.0], high=[2.0, 1.0]).double()
+    clone.load_state_dict(policy.state_dict())
+    torch.testing.assert_close(clone(td["observation"]), td["action"])
+
+
+def test_errors():
+    with pytest.raises(ValueError, match="num_centers must be a positive int, got 0"):
+        RBFPolicy(3, 1, num_centers=0, low=-1.0, high=1.0)
+    with pytest.raises(ValueError, match=r"need high > low .* low=\[1.0\], high=\[1.0\]"):
+        RBFPolicy(3, 1, num_centers=2, low=1.0, high=1.0)
+    with pytest.raises(
+        ValueError, match=r"observation must have shape \(\*batch, 3\), got \(2, 4\)"
+    ):
+        RBFPolicy(3, 1, num_centers=2, low=-1.0, high=1.0)(torch.zeros(2, 4))

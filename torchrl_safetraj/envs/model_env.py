@@ -1,0 +1,192 @@
+"""The imagined environment: ``P`` GP function samples rolled out as a TorchRL env.
+
+=====================  ========================================================
+symbol (paper)         here
+=====================  ========================================================
+:math:`P`              ``num_paths``, the batch size of the env
+:math:`x_{i,0}`        reset: ``p(x_0)`` draws (``task.initial_distribution``) or
+                       the caller's ``"observation"``
+:math:`x_{i,t+1}`      ``world_model`` on path ``path_id = i`` (Eq. 7)
+:math:`R(x_{i,t+1})`   ``("next", "reward")``: ``r + c`` with the penalty, else ``r``
+                       (Sec. IV-B, IV-C); summed over ``t`` and averaged over ``i``
+                       it is the Monte-Carlo return of Eq. 8
+=====================  ========================================================
+
+The env never terminates: imagined rollouts run a fixed horizon and unsafe rows are flagged
+(:class:`~torchrl_safetraj.transforms.safety.SafetyRejection`) and masked by the loss,
+never reset, so no row stitches two trajectories together.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.tasks.base import Task
+
+
+class PathwiseModelEnv(ModelBasedEnvBase):
+    """A batch of ``P`` imagined trajectories, row ``i`` following GP function sample ``i``.
+
+    Args:
+        world_model: a :class:`~torchrl_safetraj.models.world_model.GPWorldModel`
+            (or a module with the same ``in_keys``/``out_keys``, ``dtype`` and
+            ``resample(num_paths)``). Its dtype is the dtype of every spec.
+
+    Keyword Args:
+        task: the task; gives the action bounds, ``p(x_0)``, the reward and the penalty.
+        num_paths: ``P``, the batch size.
+        include_penalty: reward ``r + c`` (default) or ``r``. :class:`PILCOLoss` overrides
+            this for the duration of its rollouts only, via :meth:`penalty`.
+        resample_on_reset: draw fresh paths on every full reset (default). A partial reset
+            (a ``"_reset"`` mask) never redraws: the other rows keep their function.
+        device: the env's device.
+
+    State and observation keys: ``"observation"`` ``(P, D)`` and ``"path_id"`` ``(P,)``
+    int64 (both in the state spec too, so ``TransformedEnv.reset(td)`` forwards a caller's
+    start states). The reward ``(P, 1)`` is that of the *next* state.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> _ = torch.manual_seed(0)
+        >>> obs = 0.1 * torch.randn(40, 4, dtype=torch.float64)
+        >>> act = torch.randn(40, 1, dtype=torch.float64)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[40])
+        >>> noise = 0.01 * torch.randn(40, 4, dtype=torch.float64)
+        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.01 * act + noise
+        >>> gp = GPDynamics(4, 1).fit(data)
+        >>> env = PathwiseModelEnv(GPWorldModel(gp), task=get_task("cartpole"), num_paths=8)
+        >>> traj = env.rollout(5)  # random forces
+        >>> traj.batch_size, traj["next", "reward"].dtype
+        (torch.Size([8, 5]), torch.float64)
+        >>> bool((traj["path_id"] == torch.arange(8)[:, None]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        world_model: GPWorldModel,
+        *,
+        task: Task,
+        num_paths: int,
+        include_penalty: bool = True,
+        resample_on_reset: bool = True,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if not isinstance(num_paths, int) or num_paths < 1:
+            raise ValueError(
+                f"PathwiseModelEnv: num_paths must be a positive int, got {num_paths!r}."
+            )
+        gp = getattr(world_model, "gp", None)
+        for name in ("obs_dim", "action_dim"):
+            if gp is not None and getattr(gp, name) != getattr(task, name):
+                raise ValueError(
+                    f"PathwiseModelEnv: the world model's GP has {name}={getattr(gp, name)} "
+                    f"but task {task.name!r} has {name}={getattr(task, name)}; fit the GP on "
+                    "this task's data."
+                )
+        super().__init__(world_model, device=device, batch_size=torch.Size([num_paths]))
+        self.task = task
+        self.num_paths = num_paths
+        self.include_penalty = include_penalty
+        self.resample_on_reset = resample_on_reset
+        self._make_specs(world_model.dtype)
+        if world_model.mode == "sample" and world_model.num_paths != num_paths:
+            self.resample()  # a step before the first reset needs P paths already
+
+    def _make_specs(self, dtype: torch.dtype) -> None:
+        P, D, U = self.num_paths, self.task.obs_dim, self.task.action_dim
+        kw = {"device": self.device}
+        state = Composite(
+            observation=Unbounded((P, D), dtype=dtype, **kw),
+            path_id=Categorical(P, shape=(P,), dtype=torch.int64, **kw),
+            shape=(P,),
+            **kw,
+        )
+        self.observation_spec = state.clone()
+        self.state_spec = state
+        self.action_spec = Bounded(
+            low=self.task.action_low.to(dtype).expand(P, U),
+            high=self.task.action_high.to(dtype).expand(P, U),
+            shape=(P, U),
+            dtype=dtype,
+            **kw,
+        )
+        self.reward_spec = Unbounded((P, 1), dtype=dtype, **kw)
+        flag = Categorical(2, shape=(P, 1), dtype=torch.bool, **kw)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), shape=(P,), **kw)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The pipeline dtype (the world model's)."""
+        return self.world_model.dtype
+
+    def resample(self) -> None:
+        """Draws ``num_paths`` fresh function samples for the world model."""
+        self.world_model.resample(self.num_paths)
+
+    @contextmanager
+    def penalty(self, enabled: bool) -> Iterator[PathwiseModelEnv]:
+        """Context manager: sets :attr:`include_penalty`, restores the previous value on exit."""
+        previous = self.include_penalty
+        self.include_penalty = bool(enabled)
+        try:
+            yield self
+        finally:
+            self.include_penalty = previous
+
+    def _reward(self, next_obs: torch.Tensor) -> torch.Tensor:
+        if self.include_penalty:
+            return self.task.total_reward(next_obs)
+        return self.task.reward(next_obs)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        wm = self.world_model
+        next_obs = wm(tensordict.select(*wm.in_keys)).get(wm.out_keys[0])
+        done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=next_obs,
+            path_id=tensordict.get("path_id"),
+            reward=self._reward(next_obs),
+            done=done,
+            terminated=done.clone(),
+            batch_size=tensordict.batch_size,
+            device=self.device,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        P, D = self.num_paths, self.task.obs_dim
+        obs = None if tensordict is None else tensordict.get("observation", None)
+        if obs is None:
+            p0 = self.task.initial_distribution(dtype=self.dtype, device=self.device)
+            obs = p0.sample((P,))
+        elif obs.shape != (P, D):
+            raise ValueError(
+                f"PathwiseModelEnv.reset: 'observation' must have shape (num_paths, obs_dim) = "
+                f"({P}, {D}), got {tuple(obs.shape)}; pass one start state per path or none "
+                "(then x0 ~ task.initial_distribution())."
+            )
+        partial = tensordict is not None and "_reset" in tensordict.keys()
+        if self.resample_on_reset and not partial:
+            self.resample()
+        done = torch.zeros(P, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=obs.to(device=self.device, dtype=self.dtype),
+            path_id=torch.arange(P, device=self.device),
+            done=done,
+            terminated=done.clone(),
+            batch_size=[P],
+            device=self.device,
+        )
+
+
+__all__ = ["PathwiseModelEnv"]

@@ -1,0 +1,164 @@
+"""The RBF network policy of the paper (Eq. 9), squashed into the action bounds.
+
+=====================  ========================================================
+symbol (paper)         here
+=====================  ========================================================
+:math:`\\phi(x)`        ``features(observation)``, shape ``(*batch, F)``
+:math:`c_i`            :attr:`RBFPolicy.centers`, shape ``(U, N_c, F)``
+:math:`\\Lambda`        ``diag(lengthscale**2)``, :attr:`RBFPolicy.lengthscale` ``(U, F)``
+:math:`\\omega_i`       :attr:`RBFPolicy.weights`, shape ``(U, N_c)``
+:math:`k(x, c_i)`      ``exp(-1/2 (phi - c_i)^T Lambda^-1 (phi - c_i))`` (Eq. 3, unit
+                       signal variance: the weights carry the scale)
+:math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation)
+=====================  ========================================================
+
+One network per action dimension ``u`` (Sec. IV-E): every parameter carries a leading
+``U`` axis and all ``U`` networks are evaluated in one batched expression.
+
+The squashing ``g`` is the trigonometric saturation of the PILCO toolbox (``gSat``,
+Deisenroth et al., TPAMI 2015): ``sat(z) = (9 sin z + sin 3z) / 8`` is smooth, odd,
+reaches exactly ``+-1`` at ``z = +-pi/2`` with zero slope there, and so maps any real
+``z`` into ``[-1, 1]``; ``g(z) = loc + scale * sat(z)`` (``loc = (low + high) / 2``, ``scale = (high - low) / 2``) maps it into ``[low, high]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+from torch.nn.functional import softplus
+
+from torchrl_safetraj.tasks.base import Task
+
+#: initial length-scale and weight scale, as in the PILCO toolbox's cart-pole settings.
+_INIT_LENGTHSCALE = 1.0
+_INIT_WEIGHT_STD = 0.1
+
+
+def saturate(z: Tensor) -> Tensor:
+    """PILCO's smooth saturation ``(9 sin z + sin 3z) / 8``, values in ``[-1, 1]``."""
+    return (9.0 * torch.sin(z) + torch.sin(3.0 * z)) / 8.0
+
+
+def _inverse_softplus(x: float) -> float:
+    return x + math.log(-math.expm1(-x))
+
+
+class RBFPolicy(nn.Module):
+    """RBF network policy ``u = g(sum_i w_i k(phi(x), c_i))``, one network per action dim.
+
+    Args:
+        obs_dim: state dimension ``D``.
+        action_dim: action dimension ``U``.
+        num_centers: number of RBF centres ``N_c`` per action dimension.
+        low: lower action bound, a float or a tensor of shape ``(U,)``.
+        high: upper action bound, a float or a tensor of shape ``(U,)``; ``high > low``.
+        features: optional map ``(*batch, D) -> (*batch, F)`` applied to the state before
+            the kernel (e.g. ``task.features``: sin/cos of angles). ``None`` uses the raw state.
+
+    Centres start at standard-normal draws in feature space and length-scales at 1; use
+    :meth:`for_task` to initialise the centres from a task's initial-state distribution.
+
+    Inputs: ``observation`` of shape ``(*batch, D)``. Returns the action, ``(*batch, U)``,
+    in ``[low, high]``.
+
+    Examples:
+        >>> policy = RBFPolicy(4, 1, num_centers=10, low=-10.0, high=10.0)
+        >>> policy(torch.zeros(3, 4)).shape
+        torch.Size([3, 1])
+        >>> bool(policy(100 * torch.randn(5, 4)).abs().max() <= 10.0)
+        True
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        num_centers: int,
+        low: float | Tensor,
+        high: float | Tensor,
+        features: Callable[[Tensor], Tensor] | None = None,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("obs_dim", obs_dim),
+            ("action_dim", action_dim),
+            ("num_centers", num_centers),
+        ):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"RBFPolicy: {name} must be a positive int, got {value!r}.")
+        low_t = torch.as_tensor(low, dtype=torch.get_default_dtype()).expand(action_dim)
+        high_t = torch.as_tensor(high, dtype=torch.get_default_dtype()).expand(action_dim)
+        if not bool((high_t > low_t).all()):
+            raise ValueError(
+                f"RBFPolicy: need high > low in every action dimension, got low={low_t.tolist()}, "
+                f"high={high_t.tolist()}."
+            )
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.num_centers = num_centers
+        self.features = features
+        feature_dim = obs_dim if features is None else features(torch.zeros(1, obs_dim)).shape[-1]
+        self.feature_dim = feature_dim
+        self.register_buffer("action_loc", (high_t + low_t) / 2)
+        self.register_buffer("action_scale", (high_t - low_t) / 2)
+        self.centers = nn.Parameter(torch.randn(action_dim, num_centers, feature_dim))
+        self.raw_lengthscale = nn.Parameter(
+            torch.full((action_dim, feature_dim), _inverse_softplus(_INIT_LENGTHSCALE))
+        )
+        self.weights = nn.Parameter(_INIT_WEIGHT_STD * torch.randn(action_dim, num_centers))
+
+    @classmethod
+    def for_task(cls, task: Task, *, num_centers: int) -> RBFPolicy:
+        """Builds the policy for ``task``: its features, action bounds and initial states.
+
+        As in PILCO, the centres of every action network are independent draws from the
+        initial-state distribution ``p(x_0)``, mapped through ``task.features``.
+
+        Args:
+            task: the task (its ``features``, ``action_low`` / ``action_high`` and
+                ``initial_distribution`` are used).
+            num_centers: number of RBF centres per action dimension.
+
+        Examples:
+            >>> from torchrl_safetraj.tasks import get_task
+            >>> policy = RBFPolicy.for_task(get_task("cartpole"), num_centers=20)
+            >>> policy.centers.shape  # (U, N_c, F): sin/cos features of the angle
+            torch.Size([1, 20, 5])
+        """
+        policy = cls(
+            task.obs_dim,
+            task.action_dim,
+            num_centers=num_centers,
+            low=task.action_low,
+            high=task.action_high,
+            features=task.features,
+        )
+        x0 = task.initial_distribution().sample((task.action_dim, num_centers))
+        with torch.no_grad():
+            policy.centers.copy_(task.features(x0))
+        return policy
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """Positive per-dimension length-scales, ``softplus(raw_lengthscale)``, ``(U, F)``."""
+        return softplus(self.raw_lengthscale)
+
+    def forward(self, observation: Tensor) -> Tensor:
+        if observation.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"RBFPolicy: observation must have shape (*batch, {self.obs_dim}), got "
+                f"{tuple(observation.shape)}."
+            )
+        phi = observation if self.features is None else self.features(observation)
+        # (*batch, 1, 1, F) - (U, N_c, F) -> (*batch, U, N_c, F)
+        scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
+        kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))
+        z = (kernel * self.weights).sum(-1)
+        return self.action_loc + self.action_scale * saturate(z)
+
+
+__all__ = ["RBFPolicy", "saturate"]

@@ -1,0 +1,253 @@
+"""PILCO's policy objective on pathwise GP samples, with penalty and rejection (Sec. IV).
+
+=====================  ========================================================
+symbol (paper)         here
+=====================  ========================================================
+:math:`J(\\theta)`      ``expected_return``; ``loss_objective = -J``
+Eq. 8                  ``J = 1/|K| sum_{i in K} sum_{t=1}^{T} R(x_{i,t})`` over the
+                       kept trajectories ``K`` of ``P`` imagined ones (``R(x_0)`` does
+                       not depend on the policy and is left out)
+:math:`R = r + c`      the model env's reward with its penalty on (modes ``"penalty"``,
+                       ``"rejection"``); ``r`` alone in mode ``"none"``
+rejection (IV-D)       ``K`` = trajectories that never violated (``"violated"`` at
+                       ``T``); all rejected: redraw paths and start states, at most
+                       ``max_resample_attempts`` times, then skip the update
+=====================  ========================================================
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.objectives import LossModule
+
+from torchrl_safetraj.envs.model_env import PathwiseModelEnv
+from torchrl_safetraj.transforms.safety import SafetyRejection
+
+_MODES = ("rejection", "penalty", "none")
+
+
+def _unwrap(env: EnvBase) -> tuple[PathwiseModelEnv, list]:
+    """The PathwiseModelEnv under ``env`` and every transform stacked on it."""
+    transforms, stack = [], []
+    while isinstance(env, TransformedEnv):
+        stack.append(env.transform)
+        env = env.base_env
+    while stack:
+        transform = stack.pop()
+        if isinstance(transform, Compose):
+            stack.extend(transform.transforms)
+        else:
+            transforms.append(transform)
+    if not isinstance(env, PathwiseModelEnv):
+        raise ValueError(
+            f"PILCOLoss: model_env must be a PathwiseModelEnv, possibly inside a TransformedEnv, "
+            f"got {type(env).__name__}."
+        )
+    return env, transforms
+
+
+class PILCOLoss(LossModule):
+    """Negative Monte-Carlo return of ``actor`` over a differentiable imagined rollout.
+
+    Args:
+        actor: the policy, a TensorDict module writing ``"action"`` from the model env's
+            observation (e.g. ``TensorDictModule(RBFPolicy(...), ["observation"], ["action"])``).
+        model_env: a :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`, usually in a
+            ``TransformedEnv`` with :class:`~torchrl_safetraj.transforms.SafetyRejection`
+            (required in mode ``"rejection"``, which reads its ``"violated"`` flag).
+
+    Keyword Args:
+        horizon: rollout length ``T``.
+        mode: ``"rejection"`` (penalty + rejection, default), ``"penalty"`` (penalty, all
+            trajectories) or ``"none"`` (plain reward, all trajectories: the baseline).
+        max_resample_attempts: redraws after a rollout in which every trajectory was
+            rejected (the paper uses 10).
+
+    **How the mode sets the penalty.** The env's ``include_penalty`` is the env's own
+    default for anyone else who rolls it out; the loss never changes it permanently.
+    ``forward`` runs its rollouts inside ``env.penalty(mode != "none")``, which sets the
+    flag and restores the previous value on exit (even on error).
+
+    The env is not registered as a submodule, so ``loss.parameters()`` are the actor's
+    only (the GP's hyper-parameters are not trained on the return).
+
+    ``forward(tensordict)``: an optional tensordict of batch size ``[P]`` holding start
+    states ``observation`` ``(P, D)``; ``None`` (or no such entry) draws ``x0 ~ p(x0)``.
+    Redraws always draw fresh start states. The rollout is never run under ``no_grad``.
+
+    Returns a TensorDict (batch size ``[]``), float entries in the env's dtype:
+    ``loss_objective`` (``-expected_return``), ``expected_return`` (detached),
+    ``frac_rejected`` (of the last rollout), ``resample_attempts`` (redraws made) and
+    ``num_kept``. When every attempt is rejected the update is skipped: ``num_kept`` is 0,
+    ``loss_objective`` is a zero leaf (so ``backward`` works and leaves every actor
+    gradient at ``None``) and a ``RuntimeWarning`` is issued. The loss is never NaN.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safetraj import GPWorldModel, PathwiseModelEnv, RBFPolicy, SafetyRejection
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> task = get_task("cartpole")
+        >>> _ = torch.manual_seed(0)
+        >>> obs = 0.1 * torch.randn(40, 4, dtype=torch.float64)
+        >>> act = torch.randn(40, 1, dtype=torch.float64)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[40])
+        >>> noise = 0.01 * torch.randn(40, 4, dtype=torch.float64)
+        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.01 * act + noise
+        >>> env = TransformedEnv(
+        ...     PathwiseModelEnv(GPWorldModel(GPDynamics(4, 1).fit(data)), task=task, num_paths=8),
+        ...     SafetyRejection(task.violation),
+        ... )
+        >>> policy = RBFPolicy.for_task(task, num_centers=10).double()
+        >>> actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+        >>> loss = PILCOLoss(actor, env, horizon=10, mode="penalty")
+        >>> out = loss()
+        >>> out["loss_objective"].backward()
+        >>> sorted(out.keys())
+        ['expected_return', 'frac_rejected', 'loss_objective', 'num_kept', 'resample_attempts']
+        >>> policy.weights.grad.shape
+        torch.Size([1, 10])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (set with ``set_keys``).
+
+        Attributes:
+            observation: start states in the input tensordict. Defaults to ``"observation"``.
+            reward: the rollout's reward, read at ``("next", reward)``. Defaults to ``"reward"``.
+            violated: the sticky flag of :class:`SafetyRejection`, read at
+                ``("next", violated)``. Defaults to ``"violated"``.
+        """
+
+        observation: NestedKey = "observation"
+        reward: NestedKey = "reward"
+        violated: NestedKey = "violated"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor: TensorDictModuleBase,
+        model_env: EnvBase,
+        *,
+        horizon: int,
+        mode: Literal["rejection", "penalty", "none"] = "rejection",
+        max_resample_attempts: int = 10,
+    ) -> None:
+        super().__init__()
+        if mode not in _MODES:
+            raise ValueError(f"PILCOLoss: mode must be one of {_MODES}, got {mode!r}.")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"PILCOLoss: horizon must be a positive int, got {horizon!r}.")
+        if not isinstance(max_resample_attempts, int) or max_resample_attempts < 0:
+            raise ValueError(
+                "PILCOLoss: max_resample_attempts must be a non-negative int, got "
+                f"{max_resample_attempts!r}."
+            )
+        base_env, transforms = _unwrap(model_env)
+        if any(isinstance(t, SafetyRejection) and t.terminate for t in transforms):
+            raise ValueError(
+                "PILCOLoss: the model env's SafetyRejection has terminate=True; in an imagined "
+                "rollout that resets violating rows mid-rollout and stitches trajectories. Use "
+                "SafetyRejection(constraint) (terminate=False): the loss masks instead."
+            )
+        self.actor_network = actor
+        self.__dict__["model_env"] = model_env
+        self.__dict__["_base_env"] = base_env
+        self.horizon = horizon
+        self.mode = mode
+        self.max_resample_attempts = max_resample_attempts
+
+    def _start(self, tensordict: TensorDictBase | None) -> TensorDict:
+        P, D = self._base_env.num_paths, self._base_env.task.obs_dim
+        start = TensorDict(batch_size=[P], device=self._base_env.device)
+        obs = None if tensordict is None else tensordict.get(self.tensor_keys.observation, None)
+        if obs is not None:
+            if obs.shape != (P, D):
+                raise ValueError(
+                    f"PILCOLoss: start states {self.tensor_keys.observation!r} must have shape "
+                    f"(num_paths, obs_dim) = ({P}, {D}), got {tuple(obs.shape)}; pass one per "
+                    "path, or none to draw x0 from the task's initial distribution."
+                )
+            start.set("observation", obs)
+        return start
+
+    def _rollout(self, start: TensorDict) -> TensorDictBase:
+        env = self.model_env
+        return env.rollout(
+            self.horizon,
+            self.actor_network,
+            auto_reset=False,
+            tensordict=env.reset(start),
+            break_when_any_done=False,
+        )
+
+    def _kept(self, rollout: TensorDictBase) -> torch.Tensor:
+        """Bool ``(P,)``: the trajectories the estimate averages."""
+        if self.mode != "rejection":
+            return torch.ones(rollout.shape[0], dtype=torch.bool, device=rollout.device)
+        violated = rollout.get(("next", self.tensor_keys.violated), None)
+        if violated is None:
+            raise ValueError(
+                f"PILCOLoss: mode='rejection' needs ('next', {self.tensor_keys.violated!r}) in "
+                "the rollout; wrap the model env as TransformedEnv(env, "
+                "SafetyRejection(task.violation)) or set_keys(violated=...)."
+            )
+        return ~violated[:, -1, 0]
+
+    def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
+        start = self._start(tensordict)
+        base = self._base_env
+        with base.penalty(self.mode != "none"):
+            rollout = self._rollout(start)
+            kept = self._kept(rollout)
+            attempts = 0
+            # rejection mode: one host sync per rollout, not per step
+            while self.mode == "rejection" and attempts < self.max_resample_attempts:
+                if bool(kept.any()):
+                    break
+                attempts += 1
+                if not base.resample_on_reset:
+                    base.resample()
+                rollout = self._rollout(self._start(None))
+                kept = self._kept(rollout)
+        returns = rollout.get(("next", self.tensor_keys.reward)).sum(dim=(-2, -1))
+        dtype = returns.dtype
+        num_kept = kept.sum()
+        skipped = self.mode == "rejection" and not bool(kept.any())
+        if skipped:
+            warnings.warn(
+                f"PILCOLoss: every imagined trajectory violated the constraint after "
+                f"{attempts} resample attempts; skipping this update (zero loss, no gradient).",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            expected_return = torch.zeros((), dtype=dtype, device=returns.device)
+            loss = torch.zeros((), dtype=dtype, device=returns.device, requires_grad=True)
+        else:
+            expected_return = torch.where(kept, returns, 0.0).sum() / num_kept
+            loss = -expected_return
+        return TensorDict(
+            loss_objective=loss,
+            expected_return=expected_return.detach(),
+            frac_rejected=1.0 - num_kept.to(dtype) / kept.numel(),
+            resample_attempts=torch.tensor(float(attempts), dtype=dtype),
+            num_kept=num_kept.to(dtype),
+            batch_size=[],
+        )
+
+
+__all__ = ["PILCOLoss"]
