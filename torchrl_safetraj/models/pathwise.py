@@ -86,7 +86,8 @@ class _PathEvaluation(torch.autograd.Function):
         a, kernel = paths._kernel_row(z)
         update_w = paths.update_weights.index_select(1, path_id)
         weighted = kernel.mul_(update_w).mul_(grad_out.T.unsqueeze(-1))  # (D, B, S)
-        grad_a = (weighted @ paths.support).sub_(a * weighted.sum(-1, keepdim=True))
+        grad_a = (paths.support_t @ weighted.transpose(1, 2)).transpose(1, 2)  # fast GEMM shape
+        grad_a = grad_a - a * weighted.sum(-1, keepdim=True)
         return grad_z + torch.einsum("dbe,de->be", grad_a, paths.input_scale), None, None
 
 
