@@ -135,3 +135,61 @@ def test_mismatched_task_raises(make_linear_gp, box_task):
 def test_bad_num_paths_raises(make_linear_gp, box_task):
     with pytest.raises(ValueError, match="num_paths must be a positive int, got 0"):
         PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=0)
+
+
+# -- against the real GP ------------------------------------------------------------
+@pytest.fixture(scope="module")
+def real_gp():
+    """GPDynamics fitted on noisy double-integrator transitions (the box task's dynamics)."""
+    from torchrl_safetraj.models.gp import GPDynamics
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(60, 2, generator=g, dtype=torch.float64) - 0.5
+    act = 2 * torch.rand(60, 1, generator=g, dtype=torch.float64) - 1
+    nxt = obs + torch.cat([0.1 * obs[:, 1:], 0.1 * act], -1)
+    nxt = nxt + 0.005 * torch.randn(60, 2, generator=g, dtype=torch.float64)
+    data = TensorDict(observation=obs, action=act, batch_size=[60])
+    data["next", "observation"] = nxt
+    torch.manual_seed(0)
+    return GPDynamics(2, 1).fit(data)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_real_gp_specs_and_dtype(real_gp, box_task, dtype):
+    env = PathwiseModelEnv(GPWorldModel(real_gp, dtype=dtype), task=box_task, num_paths=5)
+    tenv = TransformedEnv(env, SafetyRejection(box_task.violation))
+    check_env_specs(env)
+    check_env_specs(tenv)
+    traj = tenv.rollout(4)
+    for key in ["observation", ("next", "observation"), ("next", "reward"), ("next", "cost")]:
+        assert traj[key].dtype == dtype, key
+
+
+def test_real_gp_rows_follow_their_path_for_the_whole_rollout(real_gp, box_task):
+    env = PathwiseModelEnv(GPWorldModel(real_gp), task=box_task, num_paths=6)
+    traj = env.rollout(15)  # random actions
+    torch.testing.assert_close(traj["next", "observation"][:, :-1], traj["observation"][:, 1:])
+    # re-evaluating each recorded step on path path_id reproduces the next state exactly
+    paths = env.world_model.paths
+    obs, act, pid = (
+        traj[k].reshape(-1, *traj[k].shape[2:]) for k in ("observation", "action", "path_id")
+    )
+    torch.testing.assert_close(
+        (obs + paths(obs, act, pid)).reshape(6, 15, 2), traj["next", "observation"]
+    )
+
+
+def test_real_gp_paths_differ_from_the_same_start(real_gp, box_task):
+    env = PathwiseModelEnv(GPWorldModel(real_gp), task=box_task, num_paths=6)
+    x0 = torch.tensor([[0.1, 0.2]], dtype=torch.float64).expand(6, 2).clone()
+    start = env.reset(TensorDict(observation=x0, batch_size=[6]))
+    traj = env.rollout(10, constant_policy(0.5, env), auto_reset=False, tensordict=start)
+    final = traj["next", "observation"][:, -1]
+    assert final.std(0).min() > 1e-4  # same start, same actions: only the function differs
+    # the posterior is tight near the data: all paths stay near the true double integrator
+    x, v = 0.1, 0.2
+    for _ in range(10):
+        x, v = x + 0.1 * v, v + 0.05
+    torch.testing.assert_close(
+        final.mean(0), torch.tensor([x, v], dtype=torch.float64), atol=0.05, rtol=0
+    )

@@ -240,3 +240,15 @@ def test_parameters_are_the_actors_only(make_linear_gp, box_task):
     actor = make_actor()
     loss = PILCOLoss(actor, make_env(make_linear_gp([drift(0.0, 0.0)]), box_task), horizon=3)
     assert {id(p) for p in loss.parameters()} == {id(p) for p in actor.parameters()}
+
+
+def test_keys(make_linear_gp, box_task):
+    loss = PILCOLoss(make_actor(), make_env(make_linear_gp([drift(0.0, 0.0)]), box_task), horizon=3)
+    assert loss.in_keys == ["observation"]
+    assert sorted(loss.out_keys) == sorted(loss().keys())
+    loss.set_keys(observation="x0")
+    assert loss.in_keys == ["x0"]
+    out = loss(TensorDict(x0=torch.zeros(2, 2, dtype=F64), batch_size=[2]))
+    assert float(out["num_kept"]) == 2.0
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(action="u")

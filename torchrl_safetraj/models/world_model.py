@@ -5,7 +5,7 @@ symbol (paper)         here
 =====================  ========================================================
 :math:`f_i`            path ``i`` of :attr:`GPWorldModel.paths` (Eq. 7, pathwise)
 :math:`x_{t+1}`        ``observation + f_{path_id}(observation, action)``
-                       (the GP models state deltas, Sec. III-A)
+                       (the GP models state deltas, Sec. V)
 =====================  ========================================================
 
 Each row of a batch carries a ``"path_id"`` and follows that function sample for the whole

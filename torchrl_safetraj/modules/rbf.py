@@ -12,13 +12,14 @@ symbol (paper)         here
 :math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation)
 =====================  ========================================================
 
-One network per action dimension ``u`` (Sec. IV-E): every parameter carries a leading
+One network per action dimension ``u`` (Sec. V): every parameter carries a leading
 ``U`` axis and all ``U`` networks are evaluated in one batched expression.
 
 The squashing ``g`` is the trigonometric saturation of the PILCO toolbox (``gSat``,
 Deisenroth et al., TPAMI 2015): ``sat(z) = (9 sin z + sin 3z) / 8`` is smooth, odd,
 reaches exactly ``+-1`` at ``z = +-pi/2`` with zero slope there, and so maps any real
-``z`` into ``[-1, 1]``; ``g(z) = loc + scale * sat(z)`` (``loc = (low + high) / 2``, ``scale = (high - low) / 2``) maps it into ``[low, high]``.
+``z`` into ``[-1, 1]``; ``g(z) = loc + scale * sat(z)`` with ``loc = (low + high) / 2`` and
+``scale = (high - low) / 2`` maps it into ``[low, high]``.
 """
 
 from __future__ import annotations

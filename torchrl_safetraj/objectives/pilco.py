@@ -171,6 +171,21 @@ class PILCOLoss(LossModule):
         self.mode = mode
         self.max_resample_attempts = max_resample_attempts
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The optional start-state entry of the input."""
+        return [self.tensor_keys.observation]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return [
+            "loss_objective",
+            "expected_return",
+            "frac_rejected",
+            "resample_attempts",
+            "num_kept",
+        ]
+
     def _start(self, tensordict: TensorDictBase | None) -> TensorDict:
         P, D = self._base_env.num_paths, self._base_env.task.obs_dim
         start = TensorDict(batch_size=[P], device=self._base_env.device)

@@ -52,7 +52,8 @@ class SafetyRejection(Transform):
         ...     GymEnv("Pendulum-v1"),  # violation: the pendulum's angular speed above 1
         ...     SafetyRejection(lambda obs: obs[..., 2:3].abs() > 1.0, terminate=True),
         ... )
-        >>> traj = env.rollout(200, break_when_any_done=True)
+        >>> _ = env.set_seed(0), torch.manual_seed(0)
+        >>> traj = env.rollout(200, break_when_any_done=True)  # random torques
         >>> bool(traj["next", "done"][-1]) == bool(traj["next", "violation"][-1])
         True
         >>> bool(traj["next", "violation"][:-1].any())  # the episode ends at the first one
