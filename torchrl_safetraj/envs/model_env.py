@@ -48,6 +48,9 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             (a ``"_reset"`` mask) never redraws: the other rows keep their function.
         device: the env's device.
 
+    Beside TorchRL's ``ImaginedEnv`` (moment matching, reward always 0), this env rolls out
+    sampled functions and scores them with the task.
+
     State and observation keys: ``"observation"`` ``(P, D)`` and ``"path_id"`` ``(P,)``
     int64 (both in the state spec too, so ``TransformedEnv.reset(td)`` forwards a caller's
     start states). The reward ``(P, 1)`` is that of the *next* state.

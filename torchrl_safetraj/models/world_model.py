@@ -58,6 +58,9 @@ class GPWorldModel(TensorDictModuleBase):
     ``(*batch,)`` int64; writes the next observation ``(*batch, D)``. Differentiable in the
     observation and the action.
 
+    Not TorchRL's moment-matching ``torchrl.modules.models.GPWorldModel`` (a baseline that
+    propagates Gaussian beliefs); this one propagates function samples.
+
     The current draw is a submodule (``paths``), so it moves with ``.to()`` and is saved by
     ``state_dict()``; to load a saved draw, first :meth:`resample` the same number of paths.
 

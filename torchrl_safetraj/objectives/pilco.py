@@ -259,7 +259,7 @@ class PILCOLoss(LossModule):
             loss_objective=loss,
             expected_return=expected_return.detach(),
             frac_rejected=1.0 - num_kept.to(dtype) / kept.numel(),
-            resample_attempts=torch.tensor(float(attempts), dtype=dtype),
+            resample_attempts=torch.tensor(float(attempts), dtype=dtype, device=returns.device),
             num_kept=num_kept.to(dtype),
             batch_size=[],
         )
