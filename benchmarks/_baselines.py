@@ -201,6 +201,11 @@ def botorch_matheron_sampler(
     features per output shared by all paths, scrambled-Sobol frequencies and prior weights, and
     the exact Gaussian update. The model is :func:`botorch_model`, so the posterior is ``gp``'s.
 
+    Costs are botorch's: drawing evaluates the prior paths at the data by a broadcast matmul
+    that materialises ``P x D x N x F`` features (``8 P D N F`` bytes in float64: 3.3 GB at
+    ``P = 100``, ``N = 1000``, ``D = 4``, ``F = 1024``; 16 GB at ``P = 500``). Evaluation is
+    linear in the rows, see :class:`BotorchPaths`.
+
     Args:
         gp: a fitted (exact) :class:`GPDynamics`.
         num_paths: ``P``.
