@@ -136,3 +136,19 @@ def test_predict_rejects_mismatched_inputs(exact_gp):
         exact_gp.predict(torch.zeros(3, 3), torch.zeros(3, 1))
     with pytest.raises(ValueError, match="batch shapes differ"):
         exact_gp.predict(torch.zeros(3, 2), torch.zeros(4, 1))
+
+
+def test_fit_is_robust_on_noise_free_data():
+    """Noise-free deltas drive the noise to its floor; the line search must not fail there.
+
+    Before infeasible trial points scored +inf, 4 of these 10 seeds raised a NanError.
+    """
+    for seed in range(10):
+        torch.manual_seed(seed)
+        obs = torch.randn(40, 2, dtype=torch.float64)
+        act = torch.randn(40, 1, dtype=torch.float64)
+        nxt = obs + 0.1 * torch.sin(obs) + 0.05 * act
+        data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [40])
+        gp = GPDynamics(2, 1).fit(data)
+        mean, _ = gp.predict(obs, act)
+        assert (mean - (nxt - obs)).abs().max() < 1e-3, seed

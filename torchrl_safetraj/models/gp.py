@@ -21,6 +21,7 @@ import copy
 
 import gpytorch
 import torch
+from linear_operator.utils.errors import NanError, NotPSDError
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
@@ -90,17 +91,9 @@ class GPDynamics(nn.Module):
         self.action_dim = action_dim
         self.num_inducing = num_inducing
         self.max_iter = max_iter
+        self.noise_floor = noise_floor
         in_dim = obs_dim + action_dim
-        batch = torch.Size([obs_dim])
-        self.covar_module = gpytorch.kernels.ScaleKernel(
-            gpytorch.kernels.RBFKernel(ard_num_dims=in_dim, batch_shape=batch), batch_shape=batch
-        )
-        self.likelihood = gpytorch.likelihoods.GaussianLikelihood(
-            batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(noise_floor)
-        )
-        self.covar_module.base_kernel.lengthscale = 1.0
-        self.covar_module.outputscale = 1.0
-        self.likelihood.noise = max(1e-2, 2 * noise_floor)
+        self.covar_module, self.likelihood = self._initial_hyperparameters()
         if num_inducing is not None:
             self.inducing_points = nn.Parameter(torch.zeros(obs_dim, num_inducing, in_dim))
         for name, size in (
@@ -162,17 +155,19 @@ class GPDynamics(nn.Module):
         """
         inputs, targets = self._training_pairs(data)
         stats = _standardisation(inputs, targets)
-        covar, likelihood, inducing = self._warm_start(inputs, *stats)
         x = (inputs - stats[0]) / stats[1]
         y = ((targets - stats[2]) / stats[3]).T.contiguous()  # (D, N)
         x = x.expand(self.obs_dim, *x.shape)
-        if inducing is not None:
-            covar = gpytorch.kernels.InducingPointKernel(covar, inducing, likelihood)
-        loss = _maximise_marginal_likelihood(_BatchGP(x, y, likelihood, covar), self.max_iter)
-        if not torch.isfinite(loss):
+        for covar, likelihood, inducing in self._starting_points(inputs, *stats):
+            if inducing is not None:
+                covar = gpytorch.kernels.InducingPointKernel(covar, inducing, likelihood)
+            loss = _maximise_marginal_likelihood(_BatchGP(x, y, likelihood, covar), self.max_iter)
+            if torch.isfinite(loss):
+                break
+        else:
             raise RuntimeError(
-                f"GP hyper-parameter optimisation diverged (loss {loss.item()}); the model was "
-                "left unchanged. Check the data for outliers or duplicated transitions."
+                f"GP hyper-parameter optimisation diverged (loss {loss.item()}) from every "
+                "starting point; the model was left unchanged. Check the data for outliers."
             )
         with torch.no_grad():
             if inducing is not None:
@@ -310,27 +305,49 @@ class GPDynamics(nn.Module):
         inputs = torch.cat([values["observation"], values["action"]], dim=-1)
         return inputs, values[_NEXT_OBS] - values["observation"]
 
-    def _warm_start(self, inputs, x_mean, x_std, y_mean, y_std):
+    def _initial_hyperparameters(self):
+        """Fresh kernel and likelihood modules at the default starting point."""
+        batch = torch.Size([self.obs_dim])
+        covar = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(
+                ard_num_dims=self.obs_dim + self.action_dim, batch_shape=batch
+            ),
+            batch_shape=batch,
+        )
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
+        )
+        covar.base_kernel.lengthscale = 1.0
+        covar.outputscale = 1.0
+        likelihood.noise = max(1e-2, 2 * self.noise_floor)
+        return covar, likelihood
+
+    def _starting_points(self, inputs, x_mean, x_std, y_mean, y_std):
+        """The warm start (after a first fit), then the default start, for L-BFGS."""
+        if self.num_data > 0:
+            yield self._warm_start(x_mean, x_std, y_mean, y_std)
+        covar, likelihood = self._initial_hyperparameters()
+        covar, likelihood = covar.to(self.dtype), likelihood.to(self.dtype)
+        inducing = None
+        if self.num_inducing is not None:
+            inducing = self._initial_inducing((inputs - x_mean) / x_std)
+        yield covar, likelihood, inducing
+
+    def _warm_start(self, x_mean, x_std, y_mean, y_std):
         """Copies of the hyper-parameter modules, re-expressed in the new standardisation."""
         covar = copy.deepcopy(self.covar_module)
         likelihood = copy.deepcopy(self.likelihood)
+        y_ratio = (self.target_std / y_std) ** 2
+        with torch.no_grad():
+            covar.base_kernel.lengthscale = covar.base_kernel.lengthscale * self.input_std / x_std
+            covar.outputscale = covar.outputscale * y_ratio
+            likelihood.noise = (likelihood.noise * y_ratio.unsqueeze(-1)).clamp_min(
+                likelihood.noise_covar.raw_noise_constraint.lower_bound + 1e-12
+            )
         inducing = None
-        fitted = self.num_data > 0
-        if fitted:
-            ratio = (self.input_std / x_std).squeeze()
-            y_ratio = (self.target_std / y_std) ** 2
-            with torch.no_grad():
-                covar.base_kernel.lengthscale = covar.base_kernel.lengthscale * ratio
-                covar.outputscale = covar.outputscale * y_ratio
-                likelihood.noise = (likelihood.noise * y_ratio.unsqueeze(-1)).clamp_min(
-                    likelihood.noise_covar.raw_noise_constraint.lower_bound + 1e-12
-                )
         if self.num_inducing is not None:
-            if fitted:
-                raw = self.inducing_points.detach() * self.input_std + self.input_mean
-                inducing = (raw - x_mean) / x_std
-            else:
-                inducing = self._initial_inducing((inputs - x_mean) / x_std)
+            raw = self.inducing_points.detach() * self.input_std + self.input_mean
+            inducing = (raw - x_mean) / x_std
         return covar, likelihood, inducing
 
     def _initial_inducing(self, inputs: Tensor) -> Tensor:
@@ -388,7 +405,14 @@ def _standardisation(inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor, T
 
 
 def _maximise_marginal_likelihood(model: _BatchGP, max_iter: int) -> Tensor:
-    """L-BFGS on the summed (per-datum) negative log marginal likelihood of all outputs."""
+    """L-BFGS on the summed (per-datum) negative log marginal likelihood of all outputs.
+
+    A trial point of the line search where the kernel matrix is not positive definite (or not
+    finite) scores ``+inf``, so the search backs off instead of failing.
+
+    Returns:
+        The final loss; ``+inf`` or NaN if the optimisation ended at an invalid point.
+    """
     likelihood = model.likelihood
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
     model.train()
@@ -399,14 +423,21 @@ def _maximise_marginal_likelihood(model: _BatchGP, max_iter: int) -> Tensor:
     )
     x, y = model.train_inputs[0], model.train_targets
 
+    def loss_fn():
+        try:
+            return -mll(model(x), y).sum()
+        except (NanError, NotPSDError):
+            return torch.tensor(float("inf"), dtype=x.dtype)
+
     def closure():
         optimiser.zero_grad()
-        loss = -mll(model(x), y).sum()
-        loss.backward()
+        loss = loss_fn()
+        if loss.requires_grad:
+            loss.backward()
         return loss
 
     size = x.shape[-2] + 1
     with gpytorch.settings.max_cholesky_size(size), gpytorch.settings.skip_posterior_variances():
         optimiser.step(closure)
         with torch.no_grad():
-            return -mll(model(x), y).sum()
+            return loss_fn()
