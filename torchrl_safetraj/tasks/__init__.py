@@ -2,24 +2,17 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+import inspect
 
 from torchrl_safetraj.tasks.base import Task
 
-
-def _cartpole(**kwargs) -> Task:
-    from torchrl_safetraj.tasks.cartpole import make_cartpole_task
-
-    return make_cartpole_task(**kwargs)
-
-
-def _panda(**kwargs) -> Task:
-    from torchrl_safetraj.tasks.panda import make_panda_task
-
-    return make_panda_task(**kwargs)
-
-
-TASKS: dict[str, Callable[..., Task]] = {"cartpole": _cartpole, "panda": _panda}
+#: task name -> "module:factory"; modules are imported on first use (the panda task loads
+#: pytorch-kinematics and a URDF).
+TASKS: dict[str, str] = {
+    "cartpole": "torchrl_safetraj.tasks.cartpole:make_cartpole_task",
+    "panda": "torchrl_safetraj.tasks.panda:make_panda_task",
+}
 
 
 def get_task(name: str, **kwargs) -> Task:
@@ -27,22 +20,36 @@ def get_task(name: str, **kwargs) -> Task:
 
     Args:
         name: one of ``"cartpole"``, ``"panda"``.
-        **kwargs: forwarded to the task's factory.
+        **kwargs: forwarded to the task's factory (physical parameters, bounds, ...).
 
     Raises:
-        ValueError: if ``name`` is not a registered task.
+        ValueError: if ``name`` is not a registered task, or a keyword is not one of the
+            factory's options.
 
     Examples:
         >>> task = get_task("cartpole")
         >>> task.obs_dim, task.action_dim, task.horizon
         (4, 1, 50)
+        >>> get_task("pendulum")
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown task 'pendulum'; valid tasks are: cartpole, panda.
     """
     try:
-        factory = TASKS[name]
+        module, factory_name = TASKS[name].split(":")
     except KeyError:
         raise ValueError(
             f"Unknown task {name!r}; valid tasks are: {', '.join(sorted(TASKS))}."
         ) from None
+    factory = getattr(importlib.import_module(module), factory_name)
+    options = inspect.signature(factory).parameters
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in options.values()):
+        unknown = sorted(set(kwargs) - set(options))
+        if unknown:
+            raise ValueError(
+                f"Unknown option(s) {', '.join(unknown)} for task {name!r}; valid options are: "
+                f"{', '.join(options)}."
+            )
     return factory(**kwargs)
 
 
