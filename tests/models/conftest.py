@@ -13,7 +13,10 @@ def toy_transitions(n: int, *, noise_std: float = 0.05, seed: int = 0) -> Tensor
     obs = 2.0 * torch.rand(n, 2, generator=g, dtype=torch.float64) - 1.0
     act = 2.0 * torch.rand(n, 1, generator=g, dtype=torch.float64) - 1.0
     delta = torch.stack(
-        [0.3 * torch.sin(2.0 * obs[:, 1]) + 0.2 * act[:, 0], -0.4 * torch.sin(obs[:, 0]) * obs[:, 1]],
+        [
+            0.3 * torch.sin(2.0 * obs[:, 1]) + 0.2 * act[:, 0],
+            -0.4 * torch.sin(obs[:, 0]) * obs[:, 1],
+        ],
         dim=-1,
     )
     delta = delta + noise_std * torch.randn(n, 2, generator=g, dtype=torch.float64)

@@ -40,7 +40,9 @@ def test_fit_recovers_known_lengthscales():
     f = torch.linalg.cholesky(gram) @ torch.randn(n, dtype=torch.float64)
     y = f + 0.01 * torch.randn(n, dtype=torch.float64)
     obs, act = z[:, :1], z[:, 1:]
-    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): obs + y[:, None]}, [n])
+    data = TensorDict(
+        {"observation": obs, "action": act, ("next", "observation"): obs + y[:, None]}, [n]
+    )
     fitted = GPDynamics(1, 1).fit(data).lengthscale[0]
     assert ((fitted - true_ls).abs() / true_ls).max() < 0.2, fitted
 
@@ -74,7 +76,7 @@ def test_state_dict_round_trip_into_a_fresh_model(num_inducing, toy_data):
     fresh = GPDynamics(2, 1, num_inducing=num_inducing)
     fresh.load_state_dict(gp.state_dict())
     obs, act = toy_data["observation"][:5], toy_data["action"][:5]
-    for a, b in zip(gp.predict(obs, act), fresh.predict(obs, act)):
+    for a, b in zip(gp.predict(obs, act), fresh.predict(obs, act), strict=True):
         assert torch.equal(a, b)
     gen = lambda: torch.Generator().manual_seed(7)  # noqa: E731
     pid = torch.arange(5)
@@ -94,14 +96,20 @@ def _bad(data, key, value):
     "make_bad, error, match",
     [
         (lambda d: d.exclude("action"), ValueError, "missing the key 'action'"),
-        (lambda d: d.exclude(("next", "observation")), ValueError, r"missing the key \('next', 'observation'\)"),
+        (
+            lambda d: d.exclude(("next", "observation")),
+            ValueError,
+            r"missing the key \('next', 'observation'\)",
+        ),
         (
             lambda d: _bad(d, "observation", torch.full_like(d["observation"], float("nan"))),
             ValueError,
             "'observation' contains NaN or inf",
         ),
         (
-            lambda d: _bad(d, ("next", "observation"), torch.full_like(d["observation"], float("inf"))),
+            lambda d: _bad(
+                d, ("next", "observation"), torch.full_like(d["observation"], float("inf"))
+            ),
             ValueError,
             r"\('next', 'observation'\) contains NaN or inf",
         ),
@@ -114,7 +122,9 @@ def _bad(data, key, value):
         (lambda d: d["observation"], ValueError, "expects a TensorDict"),
     ],
 )
-def test_bad_fit_data_raises_and_leaves_the_model_unchanged(exact_gp, toy_data, make_bad, error, match):
+def test_bad_fit_data_raises_and_leaves_the_model_unchanged(
+    exact_gp, toy_data, make_bad, error, match
+):
     gp = copy.deepcopy(exact_gp)
     before = {k: v.clone() for k, v in gp.state_dict().items()}
     with pytest.raises(error, match=match):

@@ -84,9 +84,13 @@ class GPDynamics(nn.Module):
     ):
         super().__init__()
         if obs_dim < 1 or action_dim < 0:
-            raise ValueError(f"obs_dim must be >= 1 and action_dim >= 0, got {obs_dim}, {action_dim}.")
+            raise ValueError(
+                f"obs_dim must be >= 1 and action_dim >= 0, got {obs_dim}, {action_dim}."
+            )
         if num_inducing is not None and num_inducing < 1:
-            raise ValueError(f"num_inducing must be a positive integer or None, got {num_inducing}.")
+            raise ValueError(
+                f"num_inducing must be a positive integer or None, got {num_inducing}."
+            )
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.num_inducing = num_inducing
@@ -354,15 +358,18 @@ class GPDynamics(nn.Module):
         """Inducing inputs drawn from the standardised training inputs, ``(D, M, E)``."""
         n = inputs.shape[0]
         idx = torch.stack(
-            [torch.randperm(max(n, self.num_inducing))[: self.num_inducing] % n for _ in range(self.obs_dim)]
+            [
+                torch.randperm(max(n, self.num_inducing))[: self.num_inducing] % n
+                for _ in range(self.obs_dim)
+            ]
         )
         jitter = 1e-3 * torch.randn(idx.shape + inputs.shape[-1:], dtype=inputs.dtype)
         return inputs[idx] + jitter * (idx >= n).unsqueeze(-1)
 
     def _set_data(self, inputs, targets, stats) -> None:
+        names = ("train_inputs", "train_targets", "input_mean", "input_std")
         for name, value in zip(
-            ("train_inputs", "train_targets", "input_mean", "input_std", "target_mean", "target_std"),
-            (inputs, targets, *stats),
+            (*names, "target_mean", "target_std"), (inputs, targets, *stats), strict=True
         ):
             setattr(self, name, value.detach().clone())
 

@@ -28,8 +28,6 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from torchrl_safetraj.models._kernel import squared_distance
-
 _CHUNK_ELEMENTS = 1 << 22
 
 
@@ -221,7 +219,6 @@ class GPSamplePaths(nn.Module):
             )
 
 
-
 def draw_paths(
     *,
     posterior: nn.Module,
@@ -258,8 +255,12 @@ def draw_paths(
     num_out, num_support, dim = support.shape
     factory = {"dtype": support.dtype, "device": support.device}
     num_bases = 1 if shared_basis else num_paths
-    omega = orthogonal_gaussian((num_bases, num_out, num_features), dim, generator=generator, **factory)
-    phase = 2 * math.pi * torch.rand(num_bases, num_out, num_features, generator=generator, **factory)
+    omega = orthogonal_gaussian(
+        (num_bases, num_out, num_features), dim, generator=generator, **factory
+    )
+    phase = (
+        2 * math.pi * torch.rand(num_bases, num_out, num_features, generator=generator, **factory)
+    )
     weights = torch.randn(num_paths, num_out, num_features, generator=generator, **factory)
     amplitude = (2.0 * posterior.outputscale / num_features).sqrt()  # (D,)
 

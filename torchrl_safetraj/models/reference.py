@@ -63,9 +63,7 @@ class SequentialConditioningSampler(nn.Module):
         generator: optional random generator.
     """
 
-    def __init__(
-        self, gp: GPDynamics, num_paths: int, *, generator: torch.Generator | None = None
-    ):
+    def __init__(self, gp: GPDynamics, num_paths: int, *, generator: torch.Generator | None = None):
         super().__init__()
         if not isinstance(gp.posterior, ExactPosterior):
             raise TypeError("SequentialConditioningSampler needs a fitted exact GPDynamics.")
