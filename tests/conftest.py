@@ -15,10 +15,6 @@ from torch import Tensor, nn
 
 from torchrl_safetraj.tasks.base import Task
 
-# The test problems are small: intra-op threads only add synchronisation, and on a shared
-# 2-core machine a busy core makes them spin (a GP fit measured 18x slower with 2 threads).
-torch.set_num_threads(1)
-
 DT = 0.1
 
 
