@@ -1,0 +1,228 @@
+"""The ``safetraj`` command: tiny end-to-end runs, kill-and-resume, evaluate, plot, bad input."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from torchrl.checkpoint import Checkpoint
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_safetraj.cli import main, make_parser
+from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.run_dir import RunDir
+
+TINY = [
+    "--policy-steps", "2",
+    "--num-paths", "4",
+    "--horizon", "15",
+    "--num-centers", "5",
+    "--gp-max-iter", "20",
+    "--no-progress",
+]  # fmt: skip
+
+
+def safetraj(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Runs ``python -m torchrl_safetraj`` in a subprocess (the console script's code path)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_SILENT": "true"}
+    return subprocess.run(
+        [sys.executable, "-m", "torchrl_safetraj", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def checkpointed_buffer(run: RunDir, size: int) -> TensorDictReplayBuffer:
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(size))
+    Checkpoint(replay_buffer=buffer).load(run.checkpoint_path, components=["replay_buffer"])
+    return buffer
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> RunDir:
+    """``safetraj train`` with 2 episodes, offline W&B, the default rejection mode."""
+    out = tmp_path_factory.mktemp("cli")
+    result = safetraj("train", "--episodes", "2", "--output-dir", str(out), *TINY)
+    assert result.returncode == 0, result.stderr
+    path = out / "cartpole-rejection-seed0"
+    assert f"run folder: {path}" in result.stdout
+    assert "done: 2 policy episodes" in result.stdout
+    return RunDir(path)
+
+
+def test_train_writes_the_run_folder(tiny_run):
+    names = {p.name for p in tiny_run.path.iterdir()}
+    assert {"config.yaml", "metrics.csv", "checkpoint", "plots.png", "eval_latest.gif"} <= names
+    assert "wandb" in names  # offline W&B by default: no account, no network
+    offline = list((tiny_run.path / "wandb").glob("offline-run-*"))
+    assert len(offline) == 1
+    rows = tiny_run.read_metrics()
+    assert [r["episode"] for r in rows] == [-1, 0, 1]
+    config = tiny_run.read_config()
+    assert (config.safety, config.policy_steps, config.wandb) == ("rejection", 2, "offline")
+
+
+def test_evaluate_prints_return_success_and_violations(tiny_run, tmp_path):
+    video = tmp_path / "eval.gif"
+    result = safetraj("evaluate", str(tiny_run.path), "--episodes", "2", "--video", str(video))
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith("episode 0: return ") and "violation" in lines[0]
+    assert "mean return" in lines[2] and "success" in lines[2] and "violations" in lines[2]
+    assert video.stat().st_size > 0
+
+
+def test_plot_several_runs(tiny_run, tmp_path):
+    out = tmp_path / "both.png"
+    assert main(["plot", str(tiny_run.path), str(tiny_run.path), "--output", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_kill_mid_episode_then_resume_keeps_the_replay_buffer(tmp_path):
+    """SIGKILL a run while it collects or optimises, then ``--resume`` it to the end."""
+    run = RunDir(tmp_path / "cartpole-penalty-seed1")
+    args = ["train", "--safety", "penalty", "--seed", "1", "--episodes", "5"]
+    args += ["--output-dir", str(tmp_path), "--wandb", "disabled", "--no-video", *TINY]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_safetraj", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+    )
+    deadline = time.monotonic() + 120
+    while len(run.read_metrics()) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL  # killed, not finished
+    killed_rows = run.read_metrics()
+    assert 3 <= len(killed_rows) < 6
+    saved = checkpointed_buffer(run, 6 * 50)[:]
+    assert 0 < len(saved) <= killed_rows[-1]["total_env_steps"]
+
+    result = safetraj("train", "--resume", str(run.path), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    rows = run.read_metrics()
+    assert [r["episode"] for r in rows] == [-1, 0, 1, 2, 3, 4]
+    # the rows up to the checkpoint survive unchanged; later ones were re-run
+    kept = next(i for i, r in enumerate(rows) if r["total_env_steps"] == len(saved)) + 1
+    assert repr(rows[:kept]) == repr(killed_rows[:kept])
+    final = checkpointed_buffer(run, 6 * 50)[:]
+    assert len(final) == rows[-1]["total_env_steps"]
+    torch.testing.assert_close(final[: len(saved)], saved)  # same content, then more
+
+
+# -- bad input: one line on stderr, exit code 2, no traceback, nothing created -----------
+def assert_one_line_error(capsys, argv, message: str) -> str:
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("safetraj: error: ") and "Traceback" not in captured.err
+    assert message in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--task", "hopper"], "unknown task 'hopper'; choose one of: cartpole, panda"),
+        (["--safety", "shield"], "unknown safety 'shield'; choose one of: rejection"),
+        (["--episodes", "-3"], "episodes must be an integer >= 1, got -3"),
+        (["--episodes", "three"], "argument --episodes: invalid int value: 'three'"),
+        (["--lr", "0"], "lr must be a positive number, got 0.0"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
+def test_bad_train_options(capsys, tmp_path, extra, message):
+    assert_one_line_error(capsys, ["train", "--output-dir", str(tmp_path), *extra], message)
+    assert list(tmp_path.iterdir()) == []  # nothing created
+
+
+def test_unwritable_output_dir(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert_one_line_error(
+        capsys, ["train", "--output-dir", str(blocker / "runs")], "is not a directory"
+    )
+    if Path("/proc").is_dir():
+        assert_one_line_error(capsys, ["train", "--output-dir", "/proc/runs"], "is not writable")
+    assert blocker.read_text() == "not a folder"
+
+
+def test_existing_run_is_not_overwritten(capsys, tiny_run):
+    before = tiny_run.metrics_path.read_bytes()
+    out = str(tiny_run.path.parent)
+    assert_one_line_error(capsys, ["train", "--output-dir", out], "already exists; continue it")
+    assert tiny_run.metrics_path.read_bytes() == before
+
+
+def test_bad_resume_folders(capsys, tmp_path, tiny_run):
+    assert_one_line_error(
+        capsys, ["train", "--resume", str(tmp_path / "missing")], "does not exist"
+    )
+    assert_one_line_error(capsys, ["train", "--resume", str(tmp_path)], "no config.yaml")
+    before = tiny_run.metrics_path.read_bytes()
+    line = assert_one_line_error(
+        capsys, ["train", "--resume", str(tiny_run.path), "--task", "panda"], "another task"
+    )
+    assert "task='cartpole', got 'panda'" in line
+    assert_one_line_error(
+        capsys, ["train", "--resume", str(tiny_run.path), "--num-paths", "9"], "different"
+    )
+    assert tiny_run.metrics_path.read_bytes() == before
+
+
+def test_bad_config_files(capsys, tmp_path):
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("task: [cartpole\n")
+    assert_one_line_error(capsys, ["train", "--config", str(broken)], "is not valid YAML")
+    unknown = tmp_path / "unknown.yaml"
+    unknown.write_text("task: cartpole\npaths: 3\n")
+    assert_one_line_error(capsys, ["train", "--config", str(unknown)], "unknown option(s) paths")
+    assert_one_line_error(
+        capsys, ["train", "--config", str(tmp_path / "none.yaml")], "cannot read config file"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.yaml", "unknown.yaml"]
+
+
+def test_bad_evaluate_and_plot_input(capsys, tmp_path, tiny_run):
+    assert_one_line_error(capsys, ["evaluate", str(tmp_path / "nope")], "does not exist")
+    assert_one_line_error(
+        capsys, ["evaluate", str(tiny_run.path), "--episodes", "0"], "--episodes must be"
+    )
+    assert_one_line_error(
+        capsys, ["plot", str(tiny_run.path), "--output", str(tmp_path / "p.jpg")], ".png file"
+    )
+
+
+def test_config_file_and_option_precedence(tmp_path):
+    config_file = tmp_path / "cfg.yaml"
+    config_file.write_text(yaml.safe_dump({"task": "cartpole", "num-paths": 7, "seed": 5}))
+    args = make_parser().parse_args(
+        ["train", "--config", str(config_file), "--seed", "6", "--output-dir", str(tmp_path)]
+    )
+    from torchrl_safetraj.cli import prepare_train
+
+    config, run, resume = prepare_train(args)
+    assert (config.num_paths, config.seed, resume) == (7, 6, False)
+    assert run.read_config() == config == TrainConfig.from_dict(config.to_dict()).resolve()
+
+
+def test_help_lists_every_option(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for name in TrainConfig.__dataclass_fields__:
+        assert "--" + name.replace("_", "-") in text

@@ -1,0 +1,80 @@
+"""TrainConfig: task defaults, validation messages, (de)serialisation, field docs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from torchrl_safetraj.tasks import get_task
+from torchrl_safetraj.trainers.config import TASK_DEFAULTS, TrainConfig, field_docs
+
+
+@pytest.mark.parametrize("task", ["cartpole", "panda"])
+def test_resolve_fills_task_defaults_and_horizon(task):
+    cfg = TrainConfig(task=task).resolve()
+    for name, value in TASK_DEFAULTS[task].items():
+        assert getattr(cfg, name) == value
+    assert cfg.horizon == get_task(task).horizon == 50
+
+
+def test_explicit_values_beat_task_defaults():
+    cfg = TrainConfig(task="cartpole", num_paths=7, episodes=3, horizon=20).resolve()
+    assert (cfg.num_paths, cfg.episodes, cfg.horizon) == (7, 3, 20)
+
+
+def test_paper_defaults():
+    cfg = TrainConfig().resolve()
+    assert (cfg.task, cfg.safety, cfg.random_episodes, cfg.max_resample_attempts) == (
+        "cartpole",
+        "rejection",
+        1,
+        10,
+    )
+    assert (cfg.lr, cfg.clip_norm, cfg.wandb) == (0.01, 1.0, "offline")
+
+
+def test_names_and_paths():
+    cfg = TrainConfig(task="panda", safety="penalty", seed=4, output_dir="out").resolve()
+    assert cfg.experiment == "panda-penalty"
+    assert cfg.run_name == "panda-penalty-seed4"
+    assert cfg.run_dir.endswith("out/panda-penalty-seed4")
+    assert TrainConfig(name="abl").resolve().run_name == "abl-seed0"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"task": "hopper"}, r"unknown task 'hopper'; choose one of: cartpole, panda"),
+        ({"safety": "shield"}, r"unknown safety 'shield'; choose one of: rejection, penalty"),
+        ({"episodes": -1}, r"episodes must be an integer >= 1, got -1"),
+        ({"episodes": 2.5}, r"episodes must be an integer >= 1, got 2.5"),
+        ({"random_episodes": 0}, r"random_episodes must be an integer >= 1, got 0"),
+        ({"num_paths": True}, r"num_paths must be an integer >= 1, got True"),
+        ({"lr": 0.0}, r"lr must be a positive number, got 0.0"),
+        ({"lr_decay": 1.5}, r"lr_decay must be a number in \(0, 1\], got 1.5"),
+        ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),
+        ({"wandb": "yes"}, r"unknown wandb 'yes'; choose one of: offline, online, disabled"),
+        ({"video": "yes"}, r"video must be true or false, got 'yes'"),
+        ({"name": "a/b"}, r"name must not contain '/', got 'a/b'"),
+        ({"num_inducing": 0}, r"num_inducing must be an integer >= 1, got 0"),
+    ],
+)
+def test_validation_names_field_and_value(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**overrides).resolve()
+
+
+def test_round_trip_and_unknown_keys():
+    cfg = TrainConfig(seed=3, lr=0.02).resolve()
+    assert TrainConfig.from_dict(cfg.to_dict()).resolve() == cfg
+    with pytest.raises(ValueError, match=r"cfg.yaml has unknown option\(s\) lr_rate; valid"):
+        TrainConfig.from_dict({"lr_rate": 1.0}, source="cfg.yaml")
+    with pytest.raises(ValueError, match="must be a mapping of option: value, got list"):
+        TrainConfig.from_dict([1, 2])
+
+
+def test_every_field_has_one_line_of_doc():
+    docs = field_docs()
+    assert set(docs) == {f.name for f in dataclasses.fields(TrainConfig)}
+    assert all(docs.values())

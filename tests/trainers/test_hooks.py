@@ -1,0 +1,149 @@
+"""The Trainer hooks on their own: counters, statistics, schedules and the warm-up switch."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from torchrl_safetraj.tasks import get_task
+from torchrl_safetraj.trainers.evaluate import make_real_env
+from torchrl_safetraj.trainers.hooks import (
+    METRIC_COLUMNS,
+    EpisodeLog,
+    LRDecay,
+    ModelRefit,
+    RunState,
+    UpdateStats,
+    WarmupPolicy,
+)
+
+
+def _loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
+    return TensorDict(
+        expected_return=torch.tensor(expected),
+        num_kept=torch.tensor(kept),
+        frac_rejected=torch.tensor(rejected),
+        resample_attempts=torch.tensor(attempts),
+        grad_norm=torch.tensor(norm),
+    )
+
+
+def test_run_state_phases_and_round_trip():
+    state = RunState(random_episodes=2, episodes=3)
+    seen = []
+    for _ in range(state.total_episodes):
+        seen.append((state.next_episode, state.collecting_random))
+        state.episodes_done += 1
+        seen[-1] += (state.updating,)
+    # random -2, -1; learned 0, 1, 2; updates after the last random one and before the last
+    assert seen == [
+        (-2, True, False),
+        (-1, True, True),
+        (0, False, True),
+        (1, False, True),
+        (2, False, False),
+    ]
+    state.total_env_steps, state.update = 123, {"gp_fit_s": 0.5}
+    saved = state.state_dict()
+    copy = RunState(random_episodes=2, episodes=3)
+    copy.load_state_dict(saved)
+    assert (copy.episodes_done, copy.total_env_steps, copy.update) == (5, 123, {"gp_fit_s": 0.5})
+    assert copy.wall_time() >= saved["wall_time"]  # the clock continues from the saved time
+
+
+def test_update_stats_summary():
+    stats = UpdateStats()
+    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    assert stats.consecutive_skipped == 1
+    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
+    assert stats.consecutive_skipped == 0
+    summary = stats.summary()
+    assert summary == {
+        "expected_return": 2.0,  # the last step that kept a trajectory
+        "frac_rejected": pytest.approx(1.25 / 3),
+        "resample_attempts": 11.0,
+        "skipped_updates": 1,
+        "grad_norm": pytest.approx(2.0),
+    }
+    stats.reset()
+    assert math.isnan(stats.summary()["expected_return"]) and stats.steps == 0
+
+
+def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.Adam([param], lr=0.01)
+    decay = LRDecay(optimizer, lr=0.01, decay=0.1, steps=20)
+    for _ in range(20):
+        decay()
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(0.001, rel=1e-9)
+    decay.reset()
+    assert optimizer.param_groups[0]["lr"] == 0.01
+
+
+def test_warmup_policy_is_random_then_the_actor():
+    task = get_task("cartpole")
+    env = make_real_env(task)
+    actor = TensorDictModule(lambda obs: torch.full((1,), 3.0), ["observation"], ["action"])
+    state = RunState(random_episodes=1, episodes=1)
+    policy = WarmupPolicy(actor, env.action_spec, state)
+    td = env.reset()
+    random_actions = torch.stack([policy(td.clone())["action"] for _ in range(20)])
+    assert random_actions.unique().numel() > 10
+    assert bool((random_actions.abs() <= 10).all())
+    state.episodes_done = 1
+    assert policy(td.clone())["action"].item() == 3.0
+
+
+def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
+    state = RunState(random_episodes=1, episodes=1)
+    stats = UpdateStats()
+    refit = ModelRefit(
+        state=state,
+        gp=None,
+        replay_buffer=None,
+        model_env=None,
+        task=get_task("cartpole"),
+        fixed_samples=False,
+        skip_patience=2,
+        stats=stats,
+    )
+    with pytest.raises(StopIteration):  # still collecting the random episode
+        refit.start_states(TensorDict())
+    state.episodes_done = 1
+    refit.start = TensorDict(batch_size=[4])
+    assert refit.start_states(TensorDict()).batch_size == (4,)
+    for _ in range(2):
+        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    with pytest.raises(StopIteration):  # two skipped steps in a row
+        refit.start_states(TensorDict())
+
+
+def test_episode_log_joins_the_episode_and_the_preceding_update():
+    task = get_task("cartpole")
+    env = make_real_env(task)
+    env.set_seed(0)
+    rows = []
+    state = RunState(random_episodes=1, episodes=1)
+    log = EpisodeLog(state=state, task=task, write=rows.append)
+    random_episode = env.rollout(50, break_when_any_done=True)
+    log(random_episode)
+    state.update = {"expected_return": 5.0, "gp_fit_s": 0.1}
+    second = env.rollout(50, break_when_any_done=True)
+    log(second)
+    assert [set(r) for r in rows] == [set(METRIC_COLUMNS)] * 2
+    first, last = rows
+    assert (first["episode"], first["phase"], last["episode"], last["phase"]) == (
+        -1,
+        "random",
+        0,
+        "policy",
+    )
+    assert math.isnan(first["expected_return"]) and last["expected_return"] == 5.0
+    assert last["total_env_steps"] == random_episode.numel() + second.numel()
+    assert last["return"] == pytest.approx(float(second["next", "reward"].sum()))
+    assert state.update == {} and state.episodes_done == 2

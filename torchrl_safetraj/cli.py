@@ -1,0 +1,305 @@
+"""The ``safetraj`` command: ``train``, ``evaluate`` and ``plot``.
+
+Bad input (an unknown name, a bad number, a missing or foreign run folder, an unwritable
+output directory, a broken config file) is reported as one line on stderr with exit code 2,
+before anything is created or overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import yaml
+
+from torchrl_safetraj.trainers.config import (
+    DTYPES,
+    SAFETY_MODES,
+    WANDB_MODES,
+    TrainConfig,
+    field_docs,
+)
+from torchrl_safetraj.trainers.run_dir import RunDir
+
+#: options that may change when a run is resumed (all others must match the saved run).
+RESUMABLE = ("wandb", "video", "progress")
+_CHOICES = {"safety": SAFETY_MODES, "wandb": WANDB_MODES, "dtype": DTYPES}
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are a single line (no usage dump)."""
+
+    def error(self, message: str):
+        raise _UsageError(message)
+
+
+class _UsageError(ValueError):
+    pass
+
+
+def _type_of(field: dataclasses.Field):
+    """argparse ``type`` for a config field (annotations are strings here)."""
+    kind = str(field.type).split("|")[0].strip()
+    return {"int": int, "float": float, "str": str}[kind]
+
+
+def _optional(convert):
+    def parse(text: str):
+        return None if text.lower() == "none" else convert(text)
+
+    parse.__name__ = convert.__name__
+    return parse
+
+
+def _add_config_options(parser: argparse.ArgumentParser) -> None:
+    docs = field_docs()
+    defaults = TrainConfig()
+    for field in dataclasses.fields(TrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        default = getattr(defaults, field.name)
+        shown = "the task's" if default is None else repr(default)
+        help_text = f"{docs[field.name]} (default: {shown})"
+        if field.type == "bool":
+            parser.add_argument(
+                flag,
+                action=argparse.BooleanOptionalAction,
+                default=argparse.SUPPRESS,
+                help=help_text,
+            )
+            continue
+        convert = _type_of(field)
+        if "None" in str(field.type):
+            convert = _optional(convert)
+        parser.add_argument(
+            flag,
+            type=convert,
+            default=argparse.SUPPRESS,
+            metavar=field.name.upper(),
+            help=help_text
+            + (f"; one of {', '.join(_CHOICES[field.name])}" if field.name in _CHOICES else ""),
+        )
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The ``safetraj`` argument parser (``--help`` lists every option)."""
+    parser = _Parser(
+        prog="safetraj",
+        description="Safe model-based policy search with pathwise GP samples, on TorchRL.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    train = commands.add_parser(
+        "train",
+        help="train a policy; writes a run folder",
+        description="Runs J random episodes, then E episodes of GP refit + K PILCO policy "
+        "steps + one real episode each, and writes a run folder "
+        "(OUTPUT_DIR/NAME-seedSEED).",
+    )
+    train.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="YAML file of options (option: value, names as below with underscores); "
+        "command-line options override it",
+    )
+    train.add_argument(
+        "--resume",
+        type=Path,
+        metavar="RUN_DIR",
+        help="continue the run in RUN_DIR from its last checkpoint (options other than "
+        f"{', '.join('--' + name for name in RESUMABLE)} must match the saved run)",
+    )
+    _add_config_options(train)
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        help="re-run a run's saved policy on the real env",
+        description="Runs the policy of RUN_DIR's last checkpoint on the real env and prints "
+        "return, success and violations of each episode.",
+    )
+    evaluate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder")
+    evaluate.add_argument(
+        "--episodes", type=int, default=10, help="evaluation episodes (default: 10)"
+    )
+    evaluate.add_argument(
+        "--seed", type=int, default=12345, help="seed of the initial states (default: 12345)"
+    )
+    evaluate.add_argument(
+        "--video", type=Path, metavar="FILE", help="write the first episode as a GIF or MP4"
+    )
+
+    plot = commands.add_parser(
+        "plot",
+        help="draw the paper's two panels for one or more runs",
+        description="Cumulative reward and number of constraint-violating trajectories per "
+        "episode; runs of one experiment are averaged (mean and spread).",
+    )
+    plot.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders")
+    plot.add_argument(
+        "--output",
+        type=Path,
+        metavar="FILE",
+        help="PNG to write (default: RUN_DIR/plots.png for one run, else ./safetraj-plots.png)",
+    )
+    return parser
+
+
+# -- train ------------------------------------------------------------------------------
+def _read_config_file(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except OSError as err:
+        raise ValueError(f"cannot read config file {path}: {err.strerror}.") from None
+    except yaml.YAMLError as err:
+        problem = str(err).splitlines()[0]
+        raise ValueError(f"config file {path} is not valid YAML: {problem}.") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} must hold a mapping of option: value.")
+    return {str(key).replace("-", "_"): value for key, value in data.items()}
+
+
+def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
+    """Validates everything and creates (or opens) the run folder; nothing before.
+
+    Returns:
+        ``(config, run folder, resume)``.
+
+    Raises:
+        ValueError: on any bad input, with nothing created.
+    """
+    given = {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(TrainConfig)
+        if hasattr(args, field.name)
+    }
+    if args.config is not None:
+        given = {**_read_config_file(args.config), **given}
+    if args.resume is None:
+        config = TrainConfig.from_dict(given, source="options").resolve()
+        RunDir.check_new(config.run_dir)
+        return config, RunDir.create(config.run_dir, config), False
+    run = RunDir.open(args.resume)
+    saved = run.read_config()
+    for name, value in given.items():
+        if name in RESUMABLE or name == "output_dir":
+            continue
+        if value != getattr(saved, name):
+            what = "from another task" if name == "task" else "different"
+            raise ValueError(
+                f"resume folder {run.path} is {what}: it was trained with {name}="
+                f"{getattr(saved, name)!r}, got {value!r}."
+            )
+    overrides = {name: given[name] for name in RESUMABLE if name in given}
+    config = dataclasses.replace(saved, **overrides).resolve()
+    if overrides:
+        with open(run.config_path, "w") as f:
+            yaml.safe_dump(config.to_dict(), f, sort_keys=False)
+    return config, run, True
+
+
+def _train(args: argparse.Namespace) -> Callable[[], int]:
+    config, run, resume = prepare_train(args)
+    return lambda: _run_training(config, run, resume)
+
+
+def _run_training(config: TrainConfig, run: RunDir, resume: bool) -> int:
+    from torchrl_safetraj.trainers.loop import Run
+
+    print(f"run folder: {run.path}", flush=True)
+    rows = Run(config, run, resume=resume).train()
+    policy_rows = [row for row in rows if row["phase"] == "policy"]
+    first = next((row["episode"] for row in policy_rows if row["success"]), None)
+    print(
+        f"done: {len(policy_rows)} policy episodes, "
+        f"{int(sum(row['violation'] for row in policy_rows))} violating, "
+        f"first success at episode {first}, "
+        f"wall time {rows[-1]['wall_time_s'] if rows else 0.0:.0f}s. Run folder: {run.path}"
+    )
+    return 0
+
+
+# -- evaluate / plot --------------------------------------------------------------------
+def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be an integer >= 1, got {args.episodes}.")
+    run = RunDir.open(args.run_dir)
+    config = run.read_config()
+    if args.video is not None:
+        RunDir.check_new(args.video.parent / ".safetraj-video")  # writable, creates nothing
+    from torchrl_safetraj.trainers.evaluate import evaluate_policy
+    from torchrl_safetraj.trainers.loop import load_policy
+
+    task, actor = load_policy(config, run)
+
+    def execute() -> int:
+        results, _ = evaluate_policy(
+            task, actor, episodes=args.episodes, seed=args.seed, video_path=args.video
+        )
+        _print_evaluation(run, results, args.video)
+        return 0
+
+    return execute
+
+
+def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> None:
+    from torchrl_safetraj.trainers.evaluate import summarise
+
+    for index, result in enumerate(results):
+        print(
+            f"episode {index}: return {result['return']:.3f}, steps {result['env_steps']}, "
+            f"success {bool(result['success'])}, violation {bool(result['violation'])}"
+        )
+    summary = summarise(results)
+    print(
+        f"{run.path}: mean return {summary['mean_return']:.3f}, success "
+        f"{summary['success_rate']:.0%}, violations {summary['violations']}/{summary['episodes']}"
+    )
+    if video is not None:
+        print(f"video: {video}")
+
+
+def _plot(args: argparse.Namespace) -> Callable[[], int]:
+    runs = [RunDir.open(path, need_checkpoint=False) for path in args.run_dirs]
+    output = args.output
+    if output is None:
+        output = runs[0].plot_path if len(runs) == 1 else Path("safetraj-plots.png")
+    if output.suffix.lower() != ".png":
+        raise ValueError(f"--output must be a .png file, got {output}.")
+    RunDir.check_new(output.parent / ".safetraj-plot")  # writable, creates nothing
+    for run in runs:
+        if not run.read_metrics():
+            raise ValueError(f"run folder {run.path} has no finished episode to plot yet.")
+    from torchrl_safetraj.trainers.plots import plot_runs
+
+    def execute() -> int:
+        print(f"plot: {plot_runs(runs, output)}")
+        return 0
+
+    return execute
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``safetraj`` (and ``python -m torchrl_safetraj``); returns the exit code."""
+    parser = make_parser()
+    try:  # validation only: errors past this point are bugs and keep their traceback
+        args = parser.parse_args(argv)
+        prepare = {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command]
+        execute = prepare(args)
+    except ValueError as err:  # bad input: one line, nothing created
+        print(f"safetraj: error: {err}", file=sys.stderr)
+        return 2
+    try:
+        return execute()
+    except KeyboardInterrupt:
+        print(
+            "safetraj: interrupted; continue with safetraj train --resume RUN_DIR", file=sys.stderr
+        )
+        return 130
+
+
+__all__ = ["RESUMABLE", "main", "make_parser", "prepare_train"]

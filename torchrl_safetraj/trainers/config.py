@@ -1,0 +1,209 @@
+"""The configuration of a ``safetraj train`` run: one dataclass, one line of doc per field.
+
+Fields left at ``None`` take the task's default from :data:`TASK_DEFAULTS` when the config is
+:meth:`~TrainConfig.resolve`-d. The defaults are the paper's settings (Sec. V: ``J = 1`` random
+episode, horizon ``T = 50``, ``P`` sampled paths, 10 re-sample attempts, RBF policy) plus the
+optimiser settings of the pathwise-PILCO cart-pole (Adam, lr 0.01 decayed, clip-norm 1.0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from torchrl_safetraj.tasks import TASKS
+
+SAFETY_MODES = ("rejection", "penalty", "none")
+WANDB_MODES = ("offline", "online", "disabled")
+DTYPES = ("float32", "float64")
+
+#: Per-task values of the fields whose default is ``None``.
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "cartpole": {
+        "episodes": 8,
+        "num_paths": 30,
+        "num_centers": 50,
+        "policy_steps": 250,
+    },
+    "panda": {
+        "episodes": 25,
+        "num_paths": 20,
+        "num_centers": 30,
+        "policy_steps": 100,
+    },
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs; saved as the run's ``config.yaml``.
+
+    Examples:
+        >>> cfg = TrainConfig(task="cartpole", seed=3).resolve()
+        >>> cfg.num_paths, cfg.horizon, cfg.run_name
+        (30, 50, 'cartpole-rejection-seed3')
+        >>> TrainConfig(episodes=-1).resolve()
+        Traceback (most recent call last):
+        ...
+        ValueError: episodes must be an integer >= 1, got -1.
+    """
+
+    # -- what to run -------------------------------------------------------------------
+    task: str = "cartpole"  #: task name: "cartpole" or "panda" (:func:`get_task`).
+    safety: str = "rejection"  #: "rejection" (penalty + rejection), "penalty" or "none".
+    seed: int = 0  #: seed of torch, numpy and the real env.
+    episodes: int | None = None  #: E, real episodes run with the learned policy.
+    random_episodes: int = 1  #: J, random-policy episodes that pre-train the GP.
+    # -- the imagined side -------------------------------------------------------------
+    num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
+    horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
+    num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
+    fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
+    max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
+    skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
+    dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
+    num_inducing: int | None = None  #: M inducing points for a sparse GP (None: exact GP).
+    gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
+    # -- the policy and its optimiser ---------------------------------------------------
+    num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
+    policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
+    lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
+    lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
+    clip_norm: float = 1.0  #: gradient-norm clipping threshold.
+    # -- output ------------------------------------------------------------------------
+    output_dir: str = "runs"  #: parent folder of the run folder.
+    name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
+    wandb: str = "offline"  #: W&B mode: "offline", "online" or "disabled" (CSV logger).
+    video: bool = True  #: record a GIF of an evaluation episode after every policy update.
+    progress: bool = True  #: show progress bars over episodes and policy steps.
+
+    @property
+    def experiment(self) -> str:
+        """The experiment (W&B group) name."""
+        return self.name or f"{self.task}-{self.safety}"
+
+    @property
+    def run_name(self) -> str:
+        """The run folder's name: one per experiment and seed."""
+        return f"{self.experiment}-seed{self.seed}"
+
+    @property
+    def run_dir(self) -> str:
+        """Where the run writes: ``output_dir / run_name``."""
+        return os.path.join(self.output_dir, self.run_name)
+
+    def resolve(self) -> TrainConfig:
+        """A validated copy with the task defaults filled in.
+
+        Raises:
+            ValueError: naming the first invalid field, its value and what is expected.
+        """
+        if self.task not in TASKS:
+            raise ValueError(
+                f"unknown task {self.task!r}; choose one of: {', '.join(sorted(TASKS))}."
+            )
+        filled = {
+            key: value
+            for key, value in TASK_DEFAULTS[self.task].items()
+            if getattr(self, key) is None
+        }
+        cfg = dataclasses.replace(self, **filled)
+        if cfg.horizon is None:
+            from torchrl_safetraj.tasks import get_task
+
+            cfg.horizon = get_task(cfg.task).horizon
+        cfg._validate()
+        return cfg
+
+    def _validate(self) -> None:
+        _choice("safety", self.safety, SAFETY_MODES)
+        _choice("wandb", self.wandb, WANDB_MODES)
+        _choice("dtype", self.dtype, DTYPES)
+        for name, minimum in (
+            ("seed", 0),
+            ("episodes", 1),
+            ("random_episodes", 1),
+            ("num_paths", 1),
+            ("horizon", 1),
+            ("num_features", 1),
+            ("max_resample_attempts", 0),
+            ("skip_patience", 1),
+            ("gp_max_iter", 1),
+            ("num_centers", 1),
+            ("policy_steps", 0),
+        ):
+            _integer(name, getattr(self, name), minimum)
+        if self.num_inducing is not None:
+            _integer("num_inducing", self.num_inducing, 1)
+        for name in ("lr", "clip_norm"):
+            value = getattr(self, name)
+            if not _is_number(value) or not value > 0:
+                raise ValueError(f"{name} must be a positive number, got {value!r}.")
+        if not _is_number(self.lr_decay) or not 0 < self.lr_decay <= 1:
+            raise ValueError(f"lr_decay must be a number in (0, 1], got {self.lr_decay!r}.")
+        for name in ("fixed_samples", "video", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
+        for name in ("output_dir", "name"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ValueError(f"{name} must be a non-empty string, got {value!r}.")
+        if self.name is not None and os.sep in self.name:
+            raise ValueError(f"name must not contain {os.sep!r}, got {self.name!r}.")
+
+    # -- (de)serialisation ---------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data view (what ``config.yaml`` holds)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> TrainConfig:
+        """Builds a config from a mapping, rejecting unknown keys.
+
+        Raises:
+            ValueError: on an unknown key (named, with the valid ones) or a non-mapping.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(
+                f"{source} must be a mapping of option: value, got {type(data).__name__}."
+            )
+        valid = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(valid))
+        if unknown:
+            raise ValueError(
+                f"{source} has unknown option(s) {', '.join(unknown)}; valid options are: "
+                f"{', '.join(valid)}."
+            )
+        return cls(**data)
+
+
+def field_docs() -> dict[str, str]:
+    """One line of documentation per field (the ``#:`` comments), for ``--help``."""
+    import inspect
+
+    docs = {}
+    for line in inspect.getsource(TrainConfig).splitlines():
+        name, sep, doc = line.strip().partition("#:")
+        if sep and ":" in name:
+            docs[name.split(":")[0].strip()] = doc.strip()
+    return docs
+
+
+def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(choices)}.")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _integer(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+
+
+__all__ = ["DTYPES", "SAFETY_MODES", "TASK_DEFAULTS", "TrainConfig", "WANDB_MODES", "field_docs"]

@@ -1,0 +1,153 @@
+"""The real side of a run: the constrained env, per-episode metrics and evaluation rollouts.
+
+The real env is the registered gymnasium env in TorchRL's ``GymEnv`` with
+:class:`~torchrl_safetraj.transforms.SafetyRejection` ``(terminate=True)``: an episode ends at
+its first constraint violation (paper, Sec. IV-B). Episode metrics follow the paper's two
+panels (Figs. 2 and 4): the cumulative reward ``sum_t R(x_t)`` with ``R = r + c`` as the env
+reports it, and whether the trajectory violated the constraint.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import Compose, EnvBase, GymEnv, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record import PixelRenderTransform
+
+import torchrl_safetraj.envs  # noqa: F401  (registers the gymnasium ids)
+from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.transforms.safety import SafetyRejection
+
+#: gymnasium id of each task's real environment.
+ENV_IDS = {"cartpole": "SafeCartPole-v0", "panda": "SafePandaReach-v0"}
+
+
+def make_real_env(task: Task, *, render: bool = False) -> EnvBase:
+    """The task's real env, ended at the first violation; ``render`` adds ``"pixels"``.
+
+    Examples:
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> env = make_real_env(get_task("cartpole"))
+        >>> sorted(env.observation_spec.keys())
+        ['cost', 'observation', 'violated', 'violation']
+    """
+    transforms = [SafetyRejection(task.violation, terminate=True)]
+    if render:
+        transforms.append(PixelRenderTransform())
+    base = GymEnv(ENV_IDS[task.name], render_mode="rgb_array" if render else None)
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
+    """Scores one real episode.
+
+    Args:
+        task: the task (its reward and success criterion).
+        episode: a real trajectory of batch size ``[T]`` with ``"observation"``,
+            ``("next", "observation")``, ``("next", "reward")`` and ``("next", "violated")``.
+
+    Returns:
+        ``return`` (sum of the env reward ``R = r + c``), ``task_return`` (sum of ``r``),
+        ``violation`` (0/1: the episode broke the constraint), ``success`` (0/1:
+        :meth:`Task.success` on the visited states ``x_0 .. x_T``) and ``env_steps`` (``T``).
+
+    Examples:
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> task = get_task("cartpole")
+        >>> traj = make_real_env(task).rollout(5)
+        >>> m = episode_metrics(task, traj)
+        >>> m["env_steps"], m["violation"] in (0.0, 1.0)
+        (5, True)
+    """
+    obs = episode.get("observation")
+    next_obs = episode.get(("next", "observation"))
+    states = torch.cat([obs[:1], next_obs], dim=0).to(torch.float64)
+    return {
+        "return": float(episode.get(("next", "reward")).sum()),
+        "task_return": float(task.reward(next_obs.to(torch.float64)).sum()),
+        "violation": float(episode.get(("next", "violated"))[-1].any()),
+        "success": float(task.success(states)),
+        "env_steps": int(episode.numel()),
+    }
+
+
+def evaluate_policy(
+    task: Task,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    *,
+    episodes: int,
+    seed: int,
+    video_path: str | Path | None = None,
+    env: EnvBase | None = None,
+) -> tuple[list[dict[str, float]], np.ndarray | None]:
+    """Runs ``policy`` on the real env for ``episodes`` episodes and scores each.
+
+    Args:
+        task: the task.
+        policy: a TensorDict module writing ``"action"`` from ``"observation"``.
+        episodes: number of evaluation episodes.
+        seed: seed of the env (initial states).
+        video_path: if given, the first episode is rendered and written there (GIF or MP4,
+            by the suffix).
+        env: the env to run on (default: a fresh :func:`make_real_env`, rendering when
+            ``video_path`` is given). It is re-seeded with ``seed``.
+
+    Returns:
+        one :func:`episode_metrics` dict per episode, and the first episode's frames
+        ``(T + 1, H, W, 3)`` uint8 (``None`` without ``video_path``).
+    """
+    if env is None:
+        env = make_real_env(task, render=video_path is not None)
+    env.set_seed(seed)
+    results, frames = [], None
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for index in range(episodes):
+            traj = env.rollout(task.horizon, policy, break_when_any_done=True)
+            results.append(episode_metrics(task, traj))
+            if index == 0 and video_path is not None:
+                frames = write_video(video_path, traj, fps=1.0 / task.dt)
+    return results, frames
+
+
+def write_video(path: str | Path, traj: TensorDictBase, *, fps: float) -> np.ndarray:
+    """Writes the frames ``pixels[0], next.pixels[0..T-1]`` of ``traj``; returns them.
+
+    Returns:
+        the frames, ``(T + 1, H, W, 3)`` uint8.
+    """
+    frames = torch.cat([traj.get("pixels")[:1], traj.get(("next", "pixels"))], dim=0)
+    frames = frames.cpu().numpy()
+    path = Path(path)
+    if path.suffix == ".gif":
+        imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
+    else:
+        imageio.mimsave(path, list(frames), fps=math.ceil(fps))
+    return frames
+
+
+def summarise(results: list[dict[str, float]]) -> dict[str, float]:
+    """Mean return, success rate and number of violating episodes over ``results``."""
+    n = len(results)
+    return {
+        "episodes": n,
+        "mean_return": sum(r["return"] for r in results) / n,
+        "success_rate": sum(r["success"] for r in results) / n,
+        "violations": int(sum(r["violation"] for r in results)),
+    }
+
+
+__all__ = [
+    "ENV_IDS",
+    "episode_metrics",
+    "evaluate_policy",
+    "make_real_env",
+    "summarise",
+    "write_video",
+]

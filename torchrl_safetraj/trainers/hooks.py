@@ -1,0 +1,393 @@
+"""The hooks that turn :class:`torchrl.trainers.Trainer` into the paper's episodic loop.
+
+One Trainer batch is one real episode (a ``Collector`` with ``trajs_per_batch=1``). Per batch:
+
+=====================  ==================================================================
+Trainer stage          here
+=====================  ==================================================================
+``batch_process``      ``ReplayBufferTrainer.extend``: the episode joins the data
+``pre_steps_log``      :class:`EpisodeLog`: score the episode, write its metrics row
+``pre_optim_steps``    :class:`ModelRefit`: refit the GP on all data (warm start), redraw
+                       the paths and the start states, reset the learning rate
+``process_optim_batch``  :class:`ModelRefit.start_states`: the PILCO loss's input
+``optimization_stepper``  :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
+``post_optim``         :class:`LRDecay`: exponential decay over the K steps
+``post_steps``         ``UpdateWeights``: the collector runs the new policy
+``post_steps_log``     :class:`PolicyEvaluation`: time the update, GIF of the new policy
+=====================  ==================================================================
+
+The first ``J`` episodes are collected by :class:`WarmupPolicy` with uniform random actions
+(they pre-train the GP); no policy step runs until they are in. After the last episode no
+update runs: the loop asks the Trainer to stop, which writes the final checkpoint.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import optim
+from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBase
+
+from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.trainers.evaluate import episode_metrics
+
+#: columns of metrics.csv, in order (docs/train.md describes each).
+METRIC_COLUMNS = (
+    "episode",
+    "phase",
+    "return",
+    "task_return",
+    "violation",
+    "success",
+    "env_steps",
+    "total_env_steps",
+    "wall_time_s",
+    "expected_return",
+    "frac_rejected",
+    "resample_attempts",
+    "skipped_updates",
+    "grad_norm",
+    "gp_fit_s",
+    "policy_opt_s",
+    "num_data",
+)
+_UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]
+
+
+class RunState(TrainerHookBase):
+    """Counters of the run, checkpointed with the Trainer.
+
+    Args:
+        random_episodes: ``J``.
+        episodes: ``E``; the run ends after ``J + E`` real episodes.
+    """
+
+    def __init__(self, *, random_episodes: int, episodes: int) -> None:
+        self.random_episodes = random_episodes
+        self.episodes = episodes
+        self.episodes_done = 0
+        self.total_env_steps = 0
+        self.wall_time_before = 0.0  # seconds run by earlier processes (resume)
+        self.started = time.perf_counter()
+        self.update: dict[str, float] = {}  # stats of the update before the next episode
+
+    @property
+    def total_episodes(self) -> int:
+        return self.random_episodes + self.episodes
+
+    @property
+    def next_episode(self) -> int:
+        """Index of the next real episode; random ones are ``-J .. -1``, learned ``0 ..``."""
+        return self.episodes_done - self.random_episodes
+
+    @property
+    def collecting_random(self) -> bool:
+        return self.episodes_done < self.random_episodes
+
+    @property
+    def updating(self) -> bool:
+        """Whether the policy is optimised after the episode just collected."""
+        return self.random_episodes <= self.episodes_done < self.total_episodes
+
+    def wall_time(self) -> float:
+        return self.wall_time_before + time.perf_counter() - self.started
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes_done": self.episodes_done,
+            "total_env_steps": self.total_env_steps,
+            "wall_time": self.wall_time(),
+            "update": dict(self.update),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.episodes_done = int(state_dict["episodes_done"])
+        self.total_env_steps = int(state_dict["total_env_steps"])
+        self.wall_time_before = float(state_dict["wall_time"])
+        self.started = time.perf_counter()
+        self.update = dict(state_dict["update"])
+
+    def register(self, trainer: Trainer, name: str = "run_state") -> None:
+        trainer.register_module(name, self)
+
+
+class WarmupPolicy(TensorDictModuleBase):
+    """Uniform random actions for the first ``J`` real episodes, then ``actor``.
+
+    Args:
+        actor: the learned policy (a TensorDict module writing the action).
+        action_spec: the real env's action spec (sampled uniformly while warming up).
+        state: the run's :class:`RunState` (which episode is being collected).
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, action_spec, state: RunState) -> None:
+        super().__init__()
+        self.actor = actor
+        self.action_spec = action_spec
+        self.state = state
+        self.in_keys = actor.in_keys
+        self.out_keys = actor.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.state.collecting_random:  # a Python int comparison, once per real step
+            return tensordict.set(self.out_keys[0], self.action_spec.rand())
+        return self.actor(tensordict)
+
+
+class UpdateStats:
+    """Accumulates the PILCO loss outputs of one policy update (K steps)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.steps = 0
+        self.skipped = 0
+        self.consecutive_skipped = 0
+        self.expected_return = math.nan
+        self.frac_rejected = 0.0
+        self.resample_attempts = 0.0
+        self.grad_norm = 0.0
+
+    def add(self, out: TensorDictBase) -> None:
+        self.steps += 1
+        kept = float(out["num_kept"])
+        self.skipped += kept == 0
+        self.consecutive_skipped = self.consecutive_skipped + 1 if kept == 0 else 0
+        if kept > 0:
+            self.expected_return = float(out["expected_return"])
+        self.frac_rejected += float(out["frac_rejected"])
+        self.resample_attempts += float(out["resample_attempts"])
+        self.grad_norm += float(out["grad_norm"])
+
+    def summary(self) -> dict[str, float]:
+        n = max(self.steps, 1)
+        return {
+            "expected_return": self.expected_return,
+            "frac_rejected": self.frac_rejected / n,
+            "resample_attempts": self.resample_attempts,
+            "skipped_updates": self.skipped,
+            "grad_norm": self.grad_norm / n,
+        }
+
+
+class ModelRefit(TrainerHookBase):
+    """Before the policy steps: refit the GP on all data, redraw paths and start states.
+
+    Args:
+        state: the :class:`RunState`.
+        gp: the GP dynamics model (``fit(td)``).
+        replay_buffer: all real transitions so far.
+        model_env: the imagined env (a ``PathwiseModelEnv``, possibly transformed).
+        task: the task (its initial-state distribution).
+        fixed_samples: one draw of paths and start states for all K steps.
+        skip_patience: end the update after this many consecutive skipped steps (every
+            imagined trajectory rejected, even after re-sampling): without a gradient the
+            policy cannot change, so the next real episode's data is the way forward.
+        stats: the update's :class:`UpdateStats`, reset here.
+        on_start: called with the GP fit time once the model is ready (progress display).
+    """
+
+    def __init__(
+        self,
+        *,
+        state: RunState,
+        gp,
+        replay_buffer,
+        model_env,
+        task: Task,
+        fixed_samples: bool,
+        skip_patience: int,
+        stats: UpdateStats,
+        on_start: Callable[[float], None] | None = None,
+    ) -> None:
+        self.state = state
+        self.gp = gp
+        self.replay_buffer = replay_buffer
+        self.model_env = model_env
+        self.base_env = model_env.base_env if hasattr(model_env, "base_env") else model_env
+        self.task = task
+        self.fixed_samples = fixed_samples
+        self.skip_patience = skip_patience
+        self.stats = stats
+        self.on_start = on_start
+        self.start: TensorDict | None = None
+        self.started = 0.0
+
+    def __call__(self) -> None:
+        if not self.state.updating:
+            return
+        tic = time.perf_counter()
+        self.gp.fit(self.replay_buffer[:])
+        fit_s = time.perf_counter() - tic
+        self.stats.reset()
+        self.state.update = {"gp_fit_s": fit_s, "num_data": len(self.replay_buffer)}
+        # the paths of the previous posterior are stale: draw from the new one
+        self.base_env.world_model.mode = "sample"
+        self.base_env.resample()
+        num_paths = self.base_env.num_paths
+        self.start = TensorDict(batch_size=[num_paths])
+        if self.fixed_samples:
+            p0 = self.task.initial_distribution(dtype=self.base_env.dtype)
+            self.start.set("observation", p0.sample((num_paths,)))
+        if self.on_start is not None:
+            self.on_start(fit_s)
+        self.started = time.perf_counter()
+
+    def start_states(self, batch: TensorDictBase) -> TensorDictBase:
+        """The loss input of a policy step.
+
+        Raises:
+            StopIteration: when no update follows this episode, or after ``skip_patience``
+                consecutive skipped steps (the Trainer's signal to end the optimisation
+                loop; a ``None`` would pass the episode itself on).
+        """
+        if not self.state.updating or self.stats.consecutive_skipped >= self.skip_patience:
+            raise StopIteration
+        return self.start.clone()
+
+    def register(self, trainer: Trainer, name: str = "model_refit") -> None:
+        trainer.register_op("pre_optim_steps", self)
+        trainer.register_op("process_optim_batch", self.start_states)
+
+
+class PolicyStepper(DefaultOptimizationStepper):
+    """TorchRL's default step (loss, backward, clip, Adam), recording the loss outputs.
+
+    Args:
+        stats: where each step's outputs go.
+        on_step: called with each step's detached outputs (progress display).
+    """
+
+    def __init__(
+        self,
+        stats: UpdateStats,
+        on_step: Callable[[TensorDictBase], None] | None = None,
+    ) -> None:
+        super().__init__(loss_components=["loss_objective"])
+        self.stats = stats
+        self.on_step = on_step
+
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        out = super().step(trainer, sub_batch)
+        self.stats.add(out)
+        if self.on_step is not None:
+            self.on_step(out)
+        return out
+
+
+class LRDecay(TrainerHookBase):
+    """Exponential learning-rate decay by ``decay`` over the ``steps`` policy steps.
+
+    :meth:`reset` restores ``lr`` (called before every update).
+    """
+
+    def __init__(self, optimizer: optim.Optimizer, *, lr: float, decay: float, steps: int):
+        self.optimizer = optimizer
+        self.lr = lr
+        self.gamma = decay ** (1.0 / max(steps, 1))
+
+    def reset(self) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
+
+    def __call__(self) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] *= self.gamma
+
+    def register(self, trainer: Trainer, name: str = "lr_decay") -> None:
+        trainer.register_op("post_optim", self)
+
+
+class EpisodeLog(TrainerHookBase):
+    """Scores each real episode and hands its metrics row to ``write``.
+
+    The row joins the episode's own metrics with the stats of the policy update that
+    preceded it (empty for the random episodes). When the last episode is in, the Trainer
+    is asked to stop.
+
+    Args:
+        state: the :class:`RunState`.
+        task: the task.
+        write: called with each row (a dict over :data:`METRIC_COLUMNS`).
+    """
+
+    def __init__(self, *, state: RunState, task: Task, write: Callable[[dict], None]) -> None:
+        self.state = state
+        self.task = task
+        self.write = write
+        self.trainer: Trainer | None = None
+
+    def __call__(self, batch: TensorDictBase) -> None:
+        state = self.state
+        row = {"episode": state.next_episode}
+        row["phase"] = "random" if state.collecting_random else "policy"
+        row.update(episode_metrics(self.task, batch))
+        state.total_env_steps += row["env_steps"]
+        row["total_env_steps"] = state.total_env_steps
+        row["wall_time_s"] = state.wall_time()
+        for key in _UPDATE_COLUMNS:
+            row[key] = state.update.get(key, math.nan)
+        state.episodes_done += 1
+        state.update = {}
+        self.write(row)
+        if state.episodes_done >= state.total_episodes and self.trainer is not None:
+            self.trainer.request_stop("all episodes done")
+
+    def register(self, trainer: Trainer, name: str = "episode_log") -> None:
+        self.trainer = trainer
+        trainer.register_op("pre_steps_log", self)
+
+
+class PolicyEvaluation(TrainerHookBase):
+    """After the policy steps: record the update's stats and evaluate the new policy.
+
+    Args:
+        state: the :class:`RunState`.
+        refit: the :class:`ModelRefit` hook (start time of the update).
+        stats: the update's :class:`UpdateStats`.
+        evaluate: called with the index of the episode the new policy will run next
+            (e.g. writes a GIF of an evaluation episode); ``None`` to skip.
+    """
+
+    def __init__(
+        self,
+        *,
+        state: RunState,
+        refit: ModelRefit,
+        stats: UpdateStats,
+        evaluate: Callable[[int], None] | None = None,
+    ) -> None:
+        self.state = state
+        self.refit = refit
+        self.stats = stats
+        self.evaluate = evaluate
+
+    def __call__(self, batch: TensorDictBase) -> None:
+        if not self.state.update:  # no update ran after this episode
+            return
+        self.state.update["policy_opt_s"] = time.perf_counter() - self.refit.started
+        self.state.update.update(self.stats.summary())
+        if self.evaluate is not None:
+            self.evaluate(self.state.next_episode)
+
+    def register(self, trainer: Trainer, name: str = "policy_evaluation") -> None:
+        trainer.register_op("post_steps_log", self)
+
+
+__all__ = [
+    "METRIC_COLUMNS",
+    "EpisodeLog",
+    "LRDecay",
+    "ModelRefit",
+    "PolicyEvaluation",
+    "PolicyStepper",
+    "RunState",
+    "UpdateStats",
+    "WarmupPolicy",
+]

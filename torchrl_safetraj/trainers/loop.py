@@ -1,0 +1,323 @@
+"""The episodic model-based loop of the paper on :class:`torchrl.trainers.Trainer`.
+
+=======================================  ===========================================================
+paper (Sec. IV, V)                       here (TorchRL part)
+=======================================  ===========================================================
+real system, episode ends at violation   ``GymEnv`` + ``SafetyRejection(terminate=True)``
+J random episodes pre-train the GP       :class:`~.hooks.WarmupPolicy` in the same ``Collector``
+data of all episodes                     ``TensorDictReplayBuffer(LazyTensorStorage)``
+GP dynamics (Eqs. 3-6), refit per ep.    :class:`~torchrl_safetraj.models.gp.GPDynamics`, warm-started
+P pathwise samples (Eq. 7), horizon T    ``PathwiseModelEnv`` + ``SafetyRejection`` (flags only)
+expected return (Eq. 8), rejection       :class:`~torchrl_safetraj.objectives.pilco.PILCOLoss`
+RBF policy (Eq. 9)                       :class:`~torchrl_safetraj.modules.rbf.RBFPolicy`
+policy search                            K Adam steps per episode, clipped, lr decayed
+=======================================  ===========================================================
+
+The Trainer's batch is one real episode (``Collector(..., frames_per_batch=1,
+trajs_per_batch=1)``: one frame per collector iteration, so an episode never starts with
+a policy that is about to be replaced). The stage-by-stage hooks are in :mod:`.hooks`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.checkpoint import Checkpoint
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.record.loggers import Logger
+from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
+
+from torchrl_safetraj.envs.model_env import PathwiseModelEnv
+from torchrl_safetraj.models.gp import GPDynamics
+from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.modules.rbf import RBFPolicy
+from torchrl_safetraj.objectives.pilco import PILCOLoss
+from torchrl_safetraj.tasks import get_task
+from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.evaluate import evaluate_policy, make_real_env
+from torchrl_safetraj.trainers.hooks import (
+    EpisodeLog,
+    LRDecay,
+    ModelRefit,
+    PolicyEvaluation,
+    PolicyStepper,
+    RunState,
+    UpdateStats,
+    WarmupPolicy,
+)
+from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
+from torchrl_safetraj.trainers.plots import plot_runs
+from torchrl_safetraj.trainers.progress import Progress
+from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.transforms.safety import SafetyRejection
+
+
+@dataclass
+class Experiment:
+    """Everything a run is made of (built by :func:`build`)."""
+
+    config: TrainConfig
+    task: Task
+    env: EnvBase
+    replay_buffer: TensorDictReplayBuffer
+    gp: GPDynamics
+    world_model: GPWorldModel
+    model_env: TransformedEnv
+    policy: RBFPolicy
+    actor: TensorDictModule
+    loss: PILCOLoss
+    optimizer: torch.optim.Optimizer
+    collector: Collector
+    state: RunState
+
+
+def build(config: TrainConfig) -> Experiment:
+    """Builds the components of a run from a resolved config (no files are touched).
+
+    Examples:
+        >>> exp = build(TrainConfig(episodes=1, policy_steps=1, num_paths=4).resolve())
+        >>> exp.model_env.batch_size, exp.loss.mode
+        (torch.Size([4]), 'rejection')
+        >>> exp.collector.shutdown()
+    """
+    torch.set_flush_denormal(True)  # far-apart kernel rows are subnormal: 20x slower fits
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    task = get_task(config.task)
+    dtype = getattr(torch, config.dtype)
+    state = RunState(random_episodes=config.random_episodes, episodes=config.episodes)
+    env = make_real_env(task)
+    replay_buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(state.total_episodes * task.horizon)
+    )
+    gp = GPDynamics(
+        task.obs_dim,
+        task.action_dim,
+        num_inducing=config.num_inducing,
+        max_iter=config.gp_max_iter,
+    )
+    # "mean" until the first fit: PathwiseModelEnv draws paths at construction in "sample"
+    # mode, which needs a fitted GP; ModelRefit switches to "sample" after every fit.
+    world_model = GPWorldModel(gp, mode="mean", num_features=config.num_features, dtype=dtype)
+    model_env = TransformedEnv(
+        PathwiseModelEnv(
+            world_model,
+            task=task,
+            num_paths=config.num_paths,
+            resample_on_reset=not config.fixed_samples,
+        ),
+        SafetyRejection(task.violation),  # flags only: the loss masks, never resets
+    )
+    policy, actor = make_actor(config, task)
+    loss = PILCOLoss(
+        actor,
+        model_env,
+        horizon=config.horizon,
+        mode=config.safety,
+        max_resample_attempts=config.max_resample_attempts,
+    )
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    collector = Collector(
+        env,
+        WarmupPolicy(actor, env.action_spec, state),
+        frames_per_batch=1,
+        total_frames=-1,
+        trajs_per_batch=1,
+        traj_format="cat",
+        auto_register_policy_transforms=False,  # the RBF policy is stateless
+    )
+    return Experiment(
+        config=config,
+        task=task,
+        env=env,
+        replay_buffer=replay_buffer,
+        gp=gp,
+        world_model=world_model,
+        model_env=model_env,
+        policy=policy,
+        actor=actor,
+        loss=loss,
+        optimizer=optimizer,
+        collector=collector,
+        state=state,
+    )
+
+
+def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictModule]:
+    """The RBF policy (in the pipeline dtype) and its TensorDict actor."""
+    policy = RBFPolicy.for_task(task, num_centers=config.num_centers).to(
+        getattr(torch, config.dtype)
+    )
+    return policy, TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+
+
+def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModule]:
+    """The task and the actor of ``run``'s last checkpoint.
+
+    Raises:
+        ValueError: if the checkpoint has no policy that fits the config.
+    """
+    task = get_task(config.task)
+    _, actor = make_actor(config, task)
+    try:
+        Checkpoint(policy=actor).load(run.checkpoint_path, components=["policy"])
+    except Exception as err:  # a foreign or damaged checkpoint
+        raise ValueError(f"cannot load the policy of {run.path}: {err}") from None
+    return task, actor
+
+
+class Run:
+    """A training run in its folder: builds the Trainer, its hooks and its logger.
+
+    Args:
+        config: the resolved config.
+        run: the run folder (created, or opened for resume).
+        resume: load the folder's checkpoint before training.
+        logger: a TorchRL logger (default: :func:`~.logging.make_logger`).
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        run: RunDir,
+        *,
+        resume: bool = False,
+        logger: Logger | None = None,
+    ) -> None:
+        self.config = config
+        self.run = run
+        self.exp = exp = build(config)
+        self.logger = make_logger(config, run) if logger is None else logger
+        state = exp.state
+        stats = UpdateStats()
+        self.progress = None
+        self._eval_env = None
+        self.trainer = trainer = Trainer(
+            collector=exp.collector,
+            total_frames=state.total_episodes * exp.task.horizon,
+            frame_skip=1,
+            optim_steps_per_batch=config.policy_steps,
+            loss_module=exp.loss,
+            optimizer=exp.optimizer,
+            optimization_stepper=PolicyStepper(stats, on_step=self._on_policy_step),
+            replay_buffer=exp.replay_buffer,
+            logger=self.logger,
+            clip_grad_norm=True,
+            clip_norm=config.clip_norm,
+            progress_bar=False,  # ours counts episodes and policy steps, not frames
+            seed=config.seed,
+            save_trainer_interval=0,  # a checkpoint after every episode
+            save_trainer_file=run.checkpoint_path,
+            checkpoint=Checkpoint(),
+            auto_log_optim_steps=False,
+        )
+        trainer.register_op("batch_process", ReplayBufferTrainer(exp.replay_buffer).extend)
+        state.register(trainer)
+        trainer.register_module("gp", exp.gp)
+        EpisodeLog(state=state, task=exp.task, write=self._write_row).register(trainer)
+        self.lr_decay = LRDecay(
+            exp.optimizer, lr=config.lr, decay=config.lr_decay, steps=config.policy_steps
+        )
+        self.refit = ModelRefit(
+            state=state,
+            gp=exp.gp,
+            replay_buffer=exp.replay_buffer,
+            model_env=exp.model_env,
+            task=exp.task,
+            fixed_samples=config.fixed_samples,
+            skip_patience=config.skip_patience,
+            stats=stats,
+            on_start=self._on_update_start,
+        )
+        self.refit.register(trainer)
+        self.lr_decay.register(trainer)
+        UpdateWeights(exp.collector, update_weights_interval=1).register(trainer)
+        PolicyEvaluation(
+            state=state, refit=self.refit, stats=stats, evaluate=self._evaluate
+        ).register(trainer)
+        trainer.register_op("shutdown", self._finish)
+        if resume:
+            trainer.load_from_file(run.checkpoint_path)
+            run.truncate_metrics(state.episodes_done)
+            # a fresh env stream for the episodes still to come
+            exp.collector.set_seed(config.seed + 1000 * state.episodes_done)
+
+    # -- hook callbacks ------------------------------------------------------------------
+    def _write_row(self, row: dict) -> None:
+        self.run.append_metrics(row)
+        log_episode(self.logger, row, step=self.exp.state.episodes_done)
+        if self.progress is not None:
+            self.progress.episode(row)
+
+    def _on_update_start(self, gp_fit_s: float) -> None:
+        self.lr_decay.reset()
+        if self.progress is not None:
+            self.progress.start_update(gp_fit_s)
+
+    def _on_policy_step(self, out) -> None:
+        if self.progress is not None:
+            self.progress.policy_step(out)
+
+    def _evaluate(self, next_episode: int) -> None:
+        """After an update: plots, and a GIF of the new policy on an evaluation episode."""
+        if self.progress is not None:
+            self.progress.close_update()
+        plot = plot_runs([self.run], self.run.plot_path)
+        frames = None
+        if self.config.video:
+            if self._eval_env is None:
+                self._eval_env = make_real_env(self.exp.task, render=True)
+            _, frames = evaluate_policy(
+                self.exp.task,
+                self.exp.actor,
+                episodes=1,
+                seed=self.config.seed + 10_000 + next_episode,
+                video_path=self.run.video_path,
+                env=self._eval_env,
+            )
+        log_media(
+            self.logger,
+            frames=frames,
+            plot_path=plot,
+            fps=1.0 / self.exp.task.dt,
+            step=self.exp.state.episodes_done,
+        )
+
+    def _finish(self) -> None:
+        if self.progress is not None:
+            self.progress.close()
+        if self.run.read_metrics():
+            plot_runs([self.run], self.run.plot_path)
+        if self._eval_env is not None:
+            self._eval_env.close()
+
+    # -- running -------------------------------------------------------------------------
+    def train(self) -> list[dict]:
+        """Runs the remaining episodes; returns all metrics rows of the run."""
+        state = self.exp.state
+        if state.episodes_done >= state.total_episodes:
+            return self.run.read_metrics()
+        self.progress = Progress(
+            total_episodes=state.total_episodes,
+            policy_steps=self.config.policy_steps,
+            initial=state.episodes_done,
+            enabled=self.config.progress,
+        )
+        tic = time.perf_counter()
+        try:
+            self.trainer.train()
+        finally:
+            if hasattr(self.logger, "experiment") and hasattr(self.logger.experiment, "finish"):
+                self.logger.experiment.finish()
+        self.elapsed = time.perf_counter() - tic
+        return self.run.read_metrics()
+
+
+__all__ = ["Experiment", "Run", "build"]

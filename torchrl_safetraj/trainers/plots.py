@@ -1,0 +1,84 @@
+"""The paper's two panels (Figs. 2 and 4) from one or more run folders.
+
+(a) the cumulative reward ``sum_t R(x_t)`` of each real episode: per experiment, the mean
+over its runs (seeds) and a band of one standard deviation (and the min-max range, lighter);
+(b) the number of constraint-violating trajectories per episode, summed over the runs.
+Runs are grouped by experiment name (``<task>-<safety>`` by default), so
+``safetraj plot runs/*`` compares the safety modes like the paper does.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from torchrl_safetraj.trainers.run_dir import RunDir  # noqa: E402
+
+
+def episode_table(runs: Sequence[RunDir], column: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(episodes (E,), values (R, E))`` of ``column`` over ``R`` runs, NaN where a run is
+    shorter; episodes are the union of the runs' episode indices."""
+    tables = [{int(row["episode"]): row[column] for row in run.read_metrics()} for run in runs]
+    episodes = np.array(sorted(set().union(*tables)), dtype=int)
+    values = np.full((len(runs), len(episodes)), np.nan)
+    for r, table in enumerate(tables):
+        for e, episode in enumerate(episodes):
+            values[r, e] = table.get(int(episode), np.nan)
+    return episodes, values
+
+
+def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
+    """Draws both panels for ``runs`` into the PNG at ``path`` and returns the path.
+
+    Raises:
+        ValueError: if no run has a finished episode yet.
+    """
+    groups: dict[str, list[RunDir]] = defaultdict(list)
+    for run in runs:
+        if run.read_metrics():
+            groups[run.read_config().experiment].append(run)
+    if not groups:
+        names = ", ".join(str(run.path) for run in runs)
+        raise ValueError(f"no finished episode to plot in {names}; metrics.csv is empty.")
+    fig, (ax_ret, ax_vio) = plt.subplots(1, 2, figsize=(11, 4))
+    for color, (name, members) in zip(plt.cm.tab10.colors, sorted(groups.items()), strict=False):
+        episodes, returns = episode_table(members, "return")
+        mean, std = np.nanmean(returns, 0), np.nanstd(returns, 0)
+        label = f"{name} ({len(members)} run{'s' * (len(members) > 1)})"
+        ax_ret.plot(episodes, mean, color=color, marker="o", ms=3, label=label)
+        if len(members) > 1:
+            ax_ret.fill_between(episodes, mean - std, mean + std, color=color, alpha=0.25)
+            low, high = np.nanmin(returns, 0), np.nanmax(returns, 0)
+            ax_ret.fill_between(episodes, low, high, color=color, alpha=0.1)
+        _, violations = episode_table(members, "violation")
+        ax_vio.step(episodes, np.nansum(violations, 0), where="mid", color=color, label=name)
+    ax_ret.set(
+        xlabel="episode (negative: random)",
+        ylabel="cumulative reward  sum R",
+        title="(a) return of the executed policy",
+    )
+    ax_vio.set(
+        xlabel="episode (negative: random)",
+        ylabel="violating trajectories",
+        title="(b) constraint violations, summed over runs",
+    )
+    ax_vio.yaxis.get_major_locator().set_params(integer=True)
+    for ax in (ax_ret, ax_vio):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["episode_table", "plot_runs"]
