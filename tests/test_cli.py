@@ -64,7 +64,9 @@ def test_train_writes_the_run_folder(tiny_run):
     assert {"config.yaml", "metrics.csv", "checkpoint", "plots.png", "eval_latest.gif"} <= names
     assert "wandb" in names  # offline W&B by default: no account, no network
     offline = list((tiny_run.path / "wandb").glob("offline-run-*"))
-    assert len(offline) == 1
+    assert len(offline) == 1 and list(offline[0].glob("run-*.wandb"))
+    media = offline[0] / "files" / "media"
+    assert list(media.glob("videos/eval/*.mp4")) and list(media.glob("images/plots_*.png"))
     rows = tiny_run.read_metrics()
     assert [r["episode"] for r in rows] == [-1, 0, 1]
     config = tiny_run.read_config()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -181,8 +182,7 @@ def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
         given = {**_read_config_file(args.config), **given}
     if args.resume is None:
         config = TrainConfig.from_dict(given, source="options").resolve()
-        RunDir.check_new(config.run_dir)
-        return config, RunDir.create(config.run_dir, config), False
+        return config, RunDir.create(config.run_dir, config), False  # validates first
     run = RunDir.open(args.resume)
     saved = run.read_config()
     for name, value in given.items():
@@ -214,11 +214,12 @@ def _run_training(config: TrainConfig, run: RunDir, resume: bool) -> int:
     rows = Run(config, run, resume=resume).train()
     policy_rows = [row for row in rows if row["phase"] == "policy"]
     first = next((row["episode"] for row in policy_rows if row["success"]), None)
+    success = "no success" if first is None else f"first success at episode {first}"
+    wall = rows[-1]["wall_time_s"] if rows else 0.0
+    violating = int(sum(row["violation"] for row in policy_rows))
     print(
-        f"done: {len(policy_rows)} policy episodes, "
-        f"{int(sum(row['violation'] for row in policy_rows))} violating, "
-        f"first success at episode {first}, "
-        f"wall time {rows[-1]['wall_time_s'] if rows else 0.0:.0f}s. Run folder: {run.path}"
+        f"done: {len(policy_rows)} policy episodes, {violating} violating, {success}, "
+        f"wall time {wall:.0f}s. Run folder: {run.path}"
     )
     return 0
 
@@ -285,6 +286,7 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``safetraj`` (and ``python -m torchrl_safetraj``); returns the exit code."""
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # no per-buffer INFO lines
     parser = make_parser()
     try:  # validation only: errors past this point are bugs and keep their traceback
         args = parser.parse_args(argv)

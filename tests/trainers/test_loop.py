@@ -97,3 +97,16 @@ def test_resume_of_a_finished_run_is_a_no_op(finished):
     assert len(again.exp.replay_buffer) == rows[-1]["total_env_steps"]
     assert again.exp.gp.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
     assert repr(again.train()) == repr(rows)  # repr: NaN == NaN
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cartpole_defaults_swing_up_within_8_episodes_and_10_minutes(tmp_path, seed):
+    """The issue's Done-when: ``safetraj train --task cartpole`` (rejection, paper defaults)."""
+    config = TrainConfig(
+        seed=seed, wandb="disabled", progress=False, video=False, output_dir=str(tmp_path)
+    ).resolve()
+    rows = Run(config, RunDir.create(config.run_dir, config)).train()
+    successes = [r["episode"] for r in rows if r["phase"] == "policy" and r["success"]]
+    assert successes and successes[0] < 8, f"no success in 8 episodes: {rows}"
+    assert rows[-1]["wall_time_s"] <= 600

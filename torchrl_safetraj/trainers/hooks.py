@@ -2,19 +2,19 @@
 
 One Trainer batch is one real episode (a ``Collector`` with ``trajs_per_batch=1``). Per batch:
 
-=====================  ==================================================================
-Trainer stage          here
-=====================  ==================================================================
-``batch_process``      ``ReplayBufferTrainer.extend``: the episode joins the data
-``pre_steps_log``      :class:`EpisodeLog`: score the episode, write its metrics row
-``pre_optim_steps``    :class:`ModelRefit`: refit the GP on all data (warm start), redraw
-                       the paths and the start states, reset the learning rate
-``process_optim_batch``  :class:`ModelRefit.start_states`: the PILCO loss's input
-``optimization_stepper``  :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
-``post_optim``         :class:`LRDecay`: exponential decay over the K steps
-``post_steps``         ``UpdateWeights``: the collector runs the new policy
-``post_steps_log``     :class:`PolicyEvaluation`: time the update, GIF of the new policy
-=====================  ==================================================================
+==========================  ====================================================================
+Trainer stage               here
+==========================  ====================================================================
+``batch_process``           ``ReplayBufferTrainer.extend``: the episode joins the data
+``pre_steps_log``           :class:`EpisodeLog`: score the episode, write its metrics row
+``pre_optim_steps``         :class:`ModelRefit`: refit the GP on all data (warm start), redraw
+                            the paths (and start states), reset the learning rate
+``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input
+``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
+``post_optim``              :class:`LRDecay`: exponential decay over the K steps
+``post_steps``              ``UpdateWeights``: the collector runs the new policy
+``post_steps_log``          :class:`PolicyEvaluation`: time the update, plots, GIF
+==========================  ====================================================================
 
 The first ``J`` episodes are collected by :class:`WarmupPolicy` with uniform random actions
 (they pre-train the GP); no policy step runs until they are in. After the last episode no

@@ -20,7 +20,6 @@ a policy that is about to be replaced). The stage-by-stage hooks are in :mod:`.h
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +29,7 @@ from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.record.loggers import Logger
+from torchrl.record.loggers import Logger, WandbLogger
 from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
@@ -310,14 +309,12 @@ class Run:
             initial=state.episodes_done,
             enabled=self.config.progress,
         )
-        tic = time.perf_counter()
         try:
             self.trainer.train()
         finally:
-            if hasattr(self.logger, "experiment") and hasattr(self.logger.experiment, "finish"):
+            if isinstance(self.logger, WandbLogger):
                 self.logger.experiment.finish()
-        self.elapsed = time.perf_counter() - tic
         return self.run.read_metrics()
 
 
-__all__ = ["Experiment", "Run", "build"]
+__all__ = ["Experiment", "Run", "build", "load_policy", "make_actor"]

@@ -1,0 +1,48 @@
+"""Logger choice, the CSV fallback and what one metrics row logs."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from torchrl.record.loggers import CSVLogger
+
+import torchrl_safetraj.trainers.logging as run_logging
+from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.run_dir import RunDir
+
+
+@pytest.fixture
+def run(tmp_path) -> RunDir:
+    return RunDir.create(tmp_path / "run", TrainConfig(wandb="disabled").resolve())
+
+
+def test_disabled_wandb_gives_the_csv_logger(run):
+    logger = run_logging.make_logger(run.read_config(), run)
+    assert isinstance(logger, CSVLogger)
+
+
+def test_wandb_that_cannot_start_falls_back_to_csv(run, monkeypatch):
+    def broken(*args, **kwargs):  # TEST MOCK: a W&B that fails to initialise
+        raise RuntimeError("no network")
+
+    monkeypatch.setattr(run_logging, "WandbLogger", broken)
+    config = TrainConfig(wandb="online").resolve()
+    with pytest.warns(RuntimeWarning, match=r"W&B could not start \(RuntimeError: no network\)"):
+        logger = run_logging.make_logger(config, run)
+    assert isinstance(logger, CSVLogger)
+
+
+def test_log_episode_writes_numeric_columns_and_skips_nan(run):
+    logger = run_logging.make_logger(run.read_config(), run)
+    row = {key: math.nan for key in METRIC_COLUMNS}
+    row.update(episode=-1, phase="random", env_steps=13, total_env_steps=13)
+    row.update({"return": -0.5, "violation": 1.0, "success": 0.0, "wall_time_s": 0.1})
+    run_logging.log_episode(logger, row, step=0)
+    scalars = run.path / "logs" / "cartpole-rejection-seed0" / "scalars"
+    logged = {p.stem for p in scalars.iterdir()}
+    assert {"return", "violation", "success", "env_steps", "episode"} <= logged
+    assert "expected_return" not in logged and "phase" not in logged  # NaN and text skipped
+    assert (scalars / "return.csv").read_text().strip() == "0,-0.5"
+    assert (scalars / "episode.csv").read_text().strip() == "0,-1.0"
