@@ -50,6 +50,7 @@ REPEATS = 3
 NUM_FEATURES = 256  # random features per output (and per path for ours), for every sampler
 MM_NUM_DATA = (200,)  # TorchRL's moment matching needs O(N^2) memory per step: 6 GB at N=200
 MM_STEPS = 2
+MM_REFERENCE_PATHS = 100  # moment matching is compared with pathwise f32 at this P
 
 
 def cartpole_data(n: int, seed: int = 0) -> TensorDict:
@@ -187,12 +188,14 @@ def main() -> None:
         gp = GPDynamics(D, U).fit(data)
         print(f"\nN={n}: GP fit {time.perf_counter() - start:.2f} s")
         print(header)
+        reference = {}  # P -> pathwise f32 (fwd, fwd+bwd) seconds
         for p in args.num_paths:
             base = base_fwd = None
             for name, (make_step, dtype) in methods(gp, p, args.quick).items():
                 repeats = 1 if name in ("exact sequential", "botorch") else REPEATS
                 r = measure(make_step, dtype, p, repeats)
                 base, base_fwd = base or r["fwd_bwd"], base_fwd or r["fwd"]
+                reference.setdefault(p, (base_fwd, base))
                 print(
                     f"{n:>5} {p:>4} {name:<20} {1e3 * r['draw']:>9.1f} {1e3 * r['fwd']:>9.1f} "
                     f"{1e3 * r['fwd_bwd']:>11.1f} {r['fwd_bwd'] / base:>7.2f} "
@@ -200,10 +203,11 @@ def main() -> None:
                     flush=True,
                 )
         if n in MM_NUM_DATA:
-            print_moment_matching(gp, data, n, base_fwd, base)
+            p_ref = min(reference, key=lambda p: abs(p - MM_REFERENCE_PATHS))
+            print_moment_matching(gp, data, n, p_ref, *reference[p_ref])
 
 
-def print_moment_matching(gp, data, n, base_fwd, base_fwd_bwd) -> None:
+def print_moment_matching(gp, data, n, p_ref, base_fwd, base_fwd_bwd) -> None:
     """TorchRL's moment matching: one Gaussian belief, so P plays no part; timed over a few
     steps and scaled to a T-step rollout (its per-step cost is constant in t)."""
     mm = torchrl_moment_matching(gp, data)
@@ -215,7 +219,7 @@ def print_moment_matching(gp, data, n, base_fwd, base_fwd_bwd) -> None:
         f"{n:>5} {'any':>4} {'torchrl MM':<20} {'-':>9} {1e3 * fwd_s:>9.1f} "
         f"{1e3 * fwd_bwd_s:>11.1f} {fwd_bwd_s / base_fwd_bwd:>7.1f} "
         f"{T * per_step_mib:>8.0f} {'-':>9}   ({MM_STEPS} steps timed, scaled to T={T}; "
-        f"fwd ratio {fwd_s / base_fwd:.1f}; ratios vs pathwise f32 at the last P)"
+        f"fwd ratio {fwd_s / base_fwd:.1f}; ratios vs pathwise f32 at P={p_ref})"
     )
 
 

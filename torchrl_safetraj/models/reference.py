@@ -75,7 +75,7 @@ class SequentialConditioningSampler(nn.Module):
     def reset(self) -> None:
         """Forgets the history: the next call starts ``P`` new function samples."""
         self._inputs: Tensor | None = None  # (D, P, t, E) past scaled inputs
-        self._whitened: Tensor | None = None  # (D, P, N, t) L_X^{-1} k(X, Z_<t)
+        self._whitened: list[Tensor] = []  # per past step, (D, P, N): L_X^{-1} k(X, z_s)
         self._chol: Tensor | None = None  # (D, P, t, t) Cholesky of k_post(Z_<t, Z_<t)
         self._draws: Tensor | None = None  # (D, P, t) whitened draws e_<t
 
@@ -96,20 +96,23 @@ class SequentialConditioningSampler(nn.Module):
         mean = (cross @ post.mean_weights.unsqueeze(-1)).squeeze(-1)
         var = post.outputscale[:, None] - whitened.pow(2).sum(-2)  # (D, P)
         jitter = gpytorch.settings.cholesky_jitter.value(a.dtype)
-        whitened = whitened.unsqueeze(1).transpose(1, -1)  # (D, P, N, 1)
+        whitened = whitened.transpose(-1, -2)  # (D, P, N)
         if self._inputs is None:
             row = a.new_zeros(*var.shape, 0)
-            self._inputs, self._whitened, self._draws = a.unsqueeze(2), whitened, row
+            self._inputs, self._draws = a.unsqueeze(2), row
         else:
             k_past = rbf(a.unsqueeze(2), self._inputs, scale.unsqueeze(-1)).squeeze(2)  # (D,P,t)
-            k_post = k_past - (whitened * self._whitened).sum(-2)
+            # one product per past step: autograd then keeps each step's factor once, not a
+            # growing concatenation per step (which costs O(T^2 P N) memory)
+            k_data = torch.stack([(whitened * w).sum(-1) for w in self._whitened], dim=-1)
+            k_post = k_past - k_data
             row = torch.linalg.solve_triangular(
                 self._chol, k_post.unsqueeze(-1), upper=False
             ).squeeze(-1)  # (D, P, t)
             mean = mean + (row * self._draws).sum(-1)
             var = var - row.pow(2).sum(-1)
             self._inputs = torch.cat([self._inputs, a.unsqueeze(2)], dim=2)
-            self._whitened = torch.cat([self._whitened, whitened], dim=-1)
+        self._whitened.append(whitened)
         std = var.clamp_min(jitter).sqrt()
         draw = torch.randn(var.shape, generator=self.generator, dtype=var.dtype)
         self._chol = self._grow(row, std)
