@@ -34,7 +34,33 @@ def _solve_upper_t(chol: Tensor, rhs: Tensor) -> Tensor:
     return torch.linalg.solve_triangular(chol.transpose(-1, -2), rhs, upper=True)
 
 
-class ExactPosterior(nn.Module):
+class _Posterior(nn.Module):
+    """What both posteriors share: ``support``, ``mean_weights``, ``outputscale`` buffers."""
+
+    def _register(self, **buffers: Tensor) -> None:
+        for name, value in buffers.items():
+            self.register_buffer(name, value, persistent=False)
+
+    def predict_latent(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior mean and variance of the latent function.
+
+        Args:
+            inputs: ``(D, B, E)``, scaled like ``support``.
+
+        Returns:
+            mean and variance, each ``(D, B)``.
+        """
+        cross = rbf(inputs, self.support, self.outputscale[:, None, None])
+        mean = (cross @ self.mean_weights.unsqueeze(-1)).squeeze(-1)
+        var = self.outputscale[:, None] - self._explained_variance(cross.transpose(-1, -2))
+        return mean, var.clamp_min(0.0)
+
+    def _explained_variance(self, cross_t: Tensor) -> Tensor:
+        """The variance the data remove at each input, ``(D, B)``, from ``k(support, x)``."""
+        raise NotImplementedError
+
+
+class ExactPosterior(_Posterior):
     """Exact GP posterior for ``D`` independent outputs.
 
     Args:
@@ -51,26 +77,17 @@ class ExactPosterior(nn.Module):
         gram = rbf(inputs, inputs, outputscale[:, None, None]) + noise[:, None, None] * eye
         chol = torch.linalg.cholesky(gram)
         mean_weights = torch.cholesky_solve(targets.unsqueeze(-1), chol).squeeze(-1)
-        self.register_buffer("support", inputs, persistent=False)
-        self.register_buffer("outputscale", outputscale, persistent=False)
-        self.register_buffer("noise_std", noise.sqrt(), persistent=False)
-        self.register_buffer("chol", chol, persistent=False)
-        self.register_buffer("mean_weights", mean_weights, persistent=False)
+        self._register(
+            support=inputs,
+            outputscale=outputscale,
+            noise_std=noise.sqrt(),
+            chol=chol,
+            mean_weights=mean_weights,
+        )
 
-    def predict_latent(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """Posterior mean and variance of the latent function (Eqs. 5-6).
-
-        Args:
-            inputs: ``(D, B, E)``, scaled like ``support``.
-
-        Returns:
-            mean and variance, each ``(D, B)``.
-        """
-        cross = rbf(inputs, self.support, self.outputscale[:, None, None])
-        mean = (cross @ self.mean_weights.unsqueeze(-1)).squeeze(-1)
-        whitened = _solve_lower(self.chol, cross.transpose(-1, -2))
-        var = self.outputscale[:, None] - whitened.pow(2).sum(-2)
-        return mean, var.clamp_min(0.0)
+    def _explained_variance(self, cross_t: Tensor) -> Tensor:
+        """``k_*^T (K + s^2 I)^{-1} k_*`` of Eq. 6."""
+        return _solve_lower(self.chol, cross_t).pow(2).sum(-2)
 
     def update_weights(self, prior_at_support: Tensor, noise: Tensor) -> Tensor:
         """Weights ``v`` of the Matheron update ``k(., X) v`` (Eq. 7).
@@ -86,7 +103,7 @@ class ExactPosterior(nn.Module):
         return self.mean_weights.unsqueeze(-1) - torch.cholesky_solve(residual, self.chol)
 
 
-class SparsePosterior(nn.Module):
+class SparsePosterior(_Posterior):
     """Titsias' optimal variational posterior ``q(u) = N(m, S)`` at inducing points.
 
     With ``A = L_zz^{-1} K_zx / s`` and ``B = I + A A^T`` (both per output),
@@ -120,27 +137,18 @@ class SparsePosterior(nn.Module):
         chol_b = torch.linalg.cholesky(eye + a @ a.transpose(-1, -2))
         c = _solve_lower(chol_b, a @ targets.unsqueeze(-1)) / noise_std
         mean_weights = _solve_upper_t(chol_zz, _solve_upper_t(chol_b, c)).squeeze(-1)
-        self.register_buffer("support", inducing, persistent=False)
-        self.register_buffer("outputscale", outputscale, persistent=False)
-        self.register_buffer("chol_zz", chol_zz, persistent=False)
-        self.register_buffer("chol_b", chol_b, persistent=False)
-        self.register_buffer("mean_weights", mean_weights, persistent=False)
+        self._register(
+            support=inducing,
+            outputscale=outputscale,
+            chol_zz=chol_zz,
+            chol_b=chol_b,
+            mean_weights=mean_weights,
+        )
 
-    def predict_latent(self, inputs: Tensor) -> tuple[Tensor, Tensor]:
-        """Mean and variance of ``q(f) = int p(f | u) q(u) du``.
-
-        Args:
-            inputs: ``(D, B, E)``, scaled like ``support``.
-
-        Returns:
-            mean and variance, each ``(D, B)``.
-        """
-        cross = rbf(inputs, self.support, self.outputscale[:, None, None])
-        mean = (cross @ self.mean_weights.unsqueeze(-1)).squeeze(-1)
-        w1 = _solve_lower(self.chol_zz, cross.transpose(-1, -2))
-        w2 = _solve_lower(self.chol_b, w1)
-        var = self.outputscale[:, None] - w1.pow(2).sum(-2) + w2.pow(2).sum(-2)
-        return mean, var.clamp_min(0.0)
+    def _explained_variance(self, cross_t: Tensor) -> Tensor:
+        """``k_*z (K_zz^{-1} - Sigma) k_z*``: the Nystrom term less the spread of ``q(u)``."""
+        w1 = _solve_lower(self.chol_zz, cross_t)
+        return w1.pow(2).sum(-2) - _solve_lower(self.chol_b, w1).pow(2).sum(-2)
 
     def update_weights(self, prior_at_support: Tensor, noise: Tensor) -> Tensor:
         """Weights ``v = K_zz^{-1} (u - f(Z))`` with ``u ~ q(u)``.
