@@ -56,10 +56,11 @@ def orthogonal_gaussian(
 
 
 class _PathEvaluation(torch.autograd.Function):
-    """``delta = target_mean + prior(z) + update(z)`` with a recomputing backward.
+    """``delta = target_mean + prior(z) + update(z)`` with a hand-written backward.
 
-    Only ``z`` receives a gradient. The backward recomputes the kernel row instead of saving
-    it, so a long rollout keeps ``O(B D F)`` per step (the feature phases), not ``O(B D S)``.
+    Only ``z`` receives a gradient. When it needs one, the forward keeps the two products the
+    backward needs: ``w * sin(phase)`` ``(B, D F)`` and ``k(a, X) * v`` ``(D, B, S)``, one tensor
+    each per step (autograd would keep the distances, the exponentials and the products).
     """
 
     @staticmethod
@@ -67,23 +68,24 @@ class _PathEvaluation(torch.autograd.Function):
         prior_w = paths.prior_weights.index_select(0, path_id)  # (B, D*F)
         update_w = paths.update_weights.index_select(1, path_id)  # (D, B, S)
         arg = paths._phase(z, path_id)
-        prior = torch.cos(arg).mul_(prior_w).view(z.shape[0], paths.obs_dim, -1).sum(-1)
+        prior = torch.cos(arg).mul_(prior_w)
         _, kernel = paths._kernel_row(z)
+        update = kernel.mul_(update_w)
         ctx.paths = paths
-        ctx.save_for_backward(z, path_id, arg)
-        return prior.add_((kernel.mul_(update_w)).sum(-1).T).add_(paths.target_mean)
+        if ctx.needs_input_grad[0]:
+            ctx.save_for_backward(z, path_id, arg.sin_().mul_(prior_w), update)
+        out = prior.view(z.shape[0], paths.obs_dim, -1).sum(-1)
+        return out.add_(update.sum(-1).T).add_(paths.target_mean)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        z, path_id, arg = ctx.saved_tensors
+        z, path_id, sin_w, update = ctx.saved_tensors
         paths = ctx.paths
-        prior_w = paths.prior_weights.index_select(0, path_id).view(*grad_out.shape, -1)
-        grad_arg = torch.sin(arg).view_as(prior_w).mul_(prior_w).mul_(grad_out.unsqueeze(-1))
-        grad_z = paths._phase_backward(grad_arg.flatten(1).neg_(), path_id)
-        a, kernel = paths._kernel_row(z)
-        update_w = paths.update_weights.index_select(1, path_id)
-        weighted = kernel.mul_(update_w).mul_(grad_out.T.unsqueeze(-1))  # (D, B, S)
+        grad_arg = (sin_w.view(*grad_out.shape, -1) * grad_out.unsqueeze(-1)).flatten(1)
+        grad_z = paths._phase_backward(grad_arg.neg_(), path_id)
+        a = paths._normalised(z)
+        weighted = update * grad_out.T.unsqueeze(-1)  # (D, B, S)
         grad_a = (paths.support_t @ weighted.transpose(1, 2)).transpose(1, 2)  # fast GEMM shape
         grad_a = grad_a - a * weighted.sum(-1, keepdim=True)
         return grad_z + torch.einsum("dbe,de->be", grad_a, paths.input_scale), None, None
@@ -188,9 +190,13 @@ class GPSamplePaths(nn.Module):
         freq = self.frequencies.index_select(1, path_id)
         return (freq * grad_arg).sum(-1).T
 
+    def _normalised(self, z: Tensor) -> Tensor:
+        """Each output's normalised inputs ``a_d(z)``, ``(D, B, E)``."""
+        return z.unsqueeze(0) * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)
+
     def _kernel_row(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised inputs ``a``, ``(D, B, E)``, and ``exp(-||a - X||^2 / 2)``, ``(D, B, S)``."""
-        a = z.unsqueeze(0) * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)
+        a = self._normalised(z)
         log_k = torch.baddbmm(self.support_half_sq, a, self.support_t)  # a.X - |X|^2 / 2
         log_k.sub_(0.5 * a.pow(2).sum(-1, keepdim=True)).clamp_max_(0.0)
         return a, log_k.exp_()
