@@ -19,6 +19,7 @@ import yaml
 from torchrl_safetraj.trainers.config import (
     DTYPES,
     SAFETY_MODES,
+    TASK_DEFAULTS,
     WANDB_MODES,
     TrainConfig,
     field_docs,
@@ -61,8 +62,13 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
-        shown = "the task's" if default is None else repr(default)
-        help_text = f"{docs[field.name]} (default: {shown})"
+        shown = repr(default)
+        if field.name in TASK_DEFAULTS["cartpole"] or field.name == "horizon":
+            shown = "the task's"
+        elif default is None:
+            shown = "none"
+        choices = f"; one of {', '.join(_CHOICES[field.name])}" if field.name in _CHOICES else ""
+        help_text = f"{docs[field.name].rstrip('.')}{choices} (default: {shown})"
         if field.type == "bool":
             parser.add_argument(
                 flag,
@@ -79,8 +85,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
             type=convert,
             default=argparse.SUPPRESS,
             metavar=field.name.upper(),
-            help=help_text
-            + (f"; one of {', '.join(_CHOICES[field.name])}" if field.name in _CHOICES else ""),
+            help=help_text,
         )
 
 

@@ -16,6 +16,7 @@ from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
     LRDecay,
     ModelRefit,
+    PolicyStepper,
     RunState,
     UpdateStats,
     WarmupPolicy,
@@ -69,9 +70,27 @@ def test_update_stats_summary():
         "resample_attempts": 11.0,
         "skipped_updates": 1,
         "grad_norm": pytest.approx(2.0),
+        "nonfinite_grads": 0,
     }
+    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
+    assert stats.summary()["nonfinite_grads"] == 1
+    assert stats.summary()["grad_norm"] == pytest.approx(2.0)  # over the finite ones
     stats.reset()
     assert math.isnan(stats.summary()["expected_return"]) and stats.steps == 0
+
+
+@pytest.mark.parametrize("bad", [math.inf, math.nan])
+def test_stepper_drops_a_nonfinite_gradient_instead_of_poisoning_the_policy(bad):
+    param = torch.nn.Parameter(torch.ones(3))
+    optimizer = torch.optim.Adam([param], lr=0.1)
+    param.grad = torch.tensor([1.0, bad, 1.0])
+    norm = PolicyStepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
+    assert not math.isfinite(norm) and param.grad is None
+    optimizer.step()
+    assert torch.equal(param.detach(), torch.ones(3))
+    param.grad = torch.tensor([3.0, 4.0, 0.0])  # a finite one is clipped to norm 1
+    assert PolicyStepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
+    torch.testing.assert_close(param.grad, torch.tensor([0.6, 0.8, 0.0]), rtol=1e-5, atol=1e-6)
 
 
 def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():

@@ -52,7 +52,7 @@ class TrainConfig:
     """
 
     # -- what to run -------------------------------------------------------------------
-    task: str = "cartpole"  #: task name: "cartpole" or "panda" (:func:`get_task`).
+    task: str = "cartpole"  #: task name: "cartpole" or "panda".
     safety: str = "rejection"  #: "rejection" (penalty + rejection), "penalty" or "none".
     seed: int = 0  #: seed of torch, numpy and the real env.
     episodes: int | None = None  #: E, real episodes run with the learned policy.

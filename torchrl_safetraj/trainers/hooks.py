@@ -52,6 +52,7 @@ METRIC_COLUMNS = (
     "resample_attempts",
     "skipped_updates",
     "grad_norm",
+    "nonfinite_grads",
     "gp_fit_s",
     "policy_opt_s",
     "num_data",
@@ -153,6 +154,7 @@ class UpdateStats:
         self.frac_rejected = 0.0
         self.resample_attempts = 0.0
         self.grad_norm = 0.0
+        self.nonfinite_grads = 0
 
     def add(self, out: TensorDictBase) -> None:
         self.steps += 1
@@ -163,7 +165,11 @@ class UpdateStats:
             self.expected_return = float(out["expected_return"])
         self.frac_rejected += float(out["frac_rejected"])
         self.resample_attempts += float(out["resample_attempts"])
-        self.grad_norm += float(out["grad_norm"])
+        norm = float(out["grad_norm"])
+        if math.isfinite(norm):
+            self.grad_norm += norm
+        else:
+            self.nonfinite_grads += 1
 
     def summary(self) -> dict[str, float]:
         n = max(self.steps, 1)
@@ -172,7 +178,8 @@ class UpdateStats:
             "frac_rejected": self.frac_rejected / n,
             "resample_attempts": self.resample_attempts,
             "skipped_updates": self.skipped,
-            "grad_norm": self.grad_norm / n,
+            "grad_norm": self.grad_norm / max(self.steps - self.nonfinite_grads, 1),
+            "nonfinite_grads": self.nonfinite_grads,
         }
 
 
@@ -259,6 +266,10 @@ class ModelRefit(TrainerHookBase):
 class PolicyStepper(DefaultOptimizationStepper):
     """TorchRL's default step (loss, backward, clip, Adam), recording the loss outputs.
 
+    A step whose gradient norm is not finite (a 50-step pathwise gradient can overflow)
+    drops the gradient instead of letting ``clip_grad_norm_`` turn every parameter into NaN:
+    Adam then skips the step. Such steps are counted in ``nonfinite_grads``.
+
     Args:
         stats: where each step's outputs go.
         on_step: called with each step's detached outputs (progress display).
@@ -272,6 +283,19 @@ class PolicyStepper(DefaultOptimizationStepper):
         super().__init__(loss_components=["loss_objective"])
         self.stats = stats
         self.on_step = on_step
+
+    @staticmethod
+    def _compute_and_clip_grad_norm(
+        optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
+    ) -> float:
+        norm = DefaultOptimizationStepper._compute_and_clip_grad_norm(
+            optimizer, clip_grad_norm, clip_norm
+        )
+        if not math.isfinite(norm):
+            for group in optimizer.param_groups:
+                for param in group["params"]:
+                    param.grad = None
+        return norm
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         out = super().step(trainer, sub_batch)
