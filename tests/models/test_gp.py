@@ -162,3 +162,37 @@ def test_fit_is_robust_on_noise_free_data():
         gp = GPDynamics(2, 1).fit(data)
         mean, _ = gp.predict(obs, act)
         assert (mean - (nxt - obs)).abs().max() < 1e-3, seed
+
+
+def _drifting_data(n: int = 40) -> TensorDict:
+    """Deltas of ``0.5 + 0.1 sin(x)`` for x in [-1, 1]: a constant drift plus a small function."""
+    obs = torch.linspace(-1.0, 1.0, n, dtype=torch.float64)[:, None]
+    act = torch.zeros_like(obs)
+    nxt = obs + 0.5 + 0.1 * torch.sin(obs)
+    return TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [n])
+
+
+@pytest.mark.parametrize("center_targets, far_mean", [(False, 0.0), (True, 0.5)])
+def test_prior_mean_far_from_the_data(center_targets, far_mean):
+    """The paper's m = 0 reverts to "no change" far away; centring reverts to the data mean."""
+    torch.manual_seed(0)
+    gp = GPDynamics(1, 1, center_targets=center_targets).fit(_drifting_data())
+    near, _ = gp.predict(torch.tensor([[0.0]], dtype=torch.float64), torch.zeros(1, 1).double())
+    far, _ = gp.predict(torch.tensor([[40.0]], dtype=torch.float64), torch.zeros(1, 1).double())
+    assert abs(near.item() - 0.5) < 1e-3
+    assert abs(far.item() - far_mean) < 1e-3
+
+
+def test_lengthscales_stay_above_the_floor_on_noise_targets():
+    """30 points of pure noise in 10 dimensions: without a floor the length-scales collapse."""
+    torch.manual_seed(0)
+    obs = torch.randn(30, 8, dtype=torch.float64)
+    act = torch.randn(30, 2, dtype=torch.float64)
+    nxt = obs + torch.randn(30, 8, dtype=torch.float64)
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [30])
+    gp = GPDynamics(8, 2, min_lengthscale=0.1).fit(data)
+    assert (gp._normalised_lengthscale() >= 0.1).all()
+    paths = gp.sample_paths(4, dtype=torch.float32)
+    x = torch.randn(4, 8, requires_grad=True)
+    paths(x, torch.randn(4, 2), torch.arange(4)).sum().backward()
+    assert torch.isfinite(x.grad).all()

@@ -53,6 +53,13 @@ class GPDynamics(nn.Module):
             (default) uses the exact GP.
         noise_floor: lower bound on each output's noise variance in standardised units (the
             paper's ``1e-4`` nugget).
+        min_lengthscale: lower bound on the length-scales in standardised input units. Without
+            it, targets that look like noise (few points in many dimensions) drive length-scales
+            to zero, and the paths' gradients overflow.
+        center_targets: if ``False`` (default) the prior mean of the deltas is zero, as in the
+            paper (Sec. III, ``m = 0``): far from the data a path predicts no change of state.
+            ``True`` centres the targets on their data mean instead (a constant prior mean),
+            which makes every imagined state drift at the data's average rate far from the data.
         max_iter: L-BFGS iterations per :meth:`fit`.
         dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
             can be cast for fast rollouts with ``sample_paths(..., dtype=torch.float32)``.
@@ -79,6 +86,8 @@ class GPDynamics(nn.Module):
         *,
         num_inducing: int | None = None,
         noise_floor: float = 1e-4,
+        min_lengthscale: float = 0.1,
+        center_targets: bool = False,
         max_iter: int = 100,
         dtype: torch.dtype = torch.float64,
     ):
@@ -96,6 +105,8 @@ class GPDynamics(nn.Module):
         self.num_inducing = num_inducing
         self.max_iter = max_iter
         self.noise_floor = noise_floor
+        self.min_lengthscale = min_lengthscale
+        self.center_targets = center_targets
         in_dim = obs_dim + action_dim
         self.covar_module, self.likelihood = self._initial_hyperparameters()
         if num_inducing is not None:
@@ -158,7 +169,7 @@ class GPDynamics(nn.Module):
             RuntimeError: if the optimisation diverges; the model is left unchanged.
         """
         inputs, targets = self._training_pairs(data)
-        stats = _standardisation(inputs, targets)
+        stats = _standardisation(inputs, targets, center_targets=self.center_targets)
         x = (inputs - stats[0]) / stats[1]
         y = ((targets - stats[2]) / stats[3]).T.contiguous()  # (D, N)
         x = x.expand(self.obs_dim, *x.shape)
@@ -314,7 +325,9 @@ class GPDynamics(nn.Module):
         batch = torch.Size([self.obs_dim])
         covar = gpytorch.kernels.ScaleKernel(
             gpytorch.kernels.RBFKernel(
-                ard_num_dims=self.obs_dim + self.action_dim, batch_shape=batch
+                ard_num_dims=self.obs_dim + self.action_dim,
+                batch_shape=batch,
+                lengthscale_constraint=gpytorch.constraints.GreaterThan(self.min_lengthscale),
             ),
             batch_shape=batch,
         )
@@ -343,7 +356,8 @@ class GPDynamics(nn.Module):
         likelihood = copy.deepcopy(self.likelihood)
         y_ratio = (self.target_std / y_std) ** 2
         with torch.no_grad():
-            covar.base_kernel.lengthscale = covar.base_kernel.lengthscale * self.input_std / x_std
+            lengthscale = covar.base_kernel.lengthscale * self.input_std / x_std
+            covar.base_kernel.lengthscale = lengthscale.clamp_min(self.min_lengthscale + 1e-9)
             covar.outputscale = covar.outputscale * y_ratio
             likelihood.noise = (likelihood.noise * y_ratio.unsqueeze(-1)).clamp_min(
                 likelihood.noise_covar.raw_noise_constraint.lower_bound + 1e-12
@@ -401,14 +415,16 @@ class GPDynamics(nn.Module):
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, N={self.num_data}"
 
 
-def _standardisation(inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _standardisation(
+    inputs: Tensor, targets: Tensor, *, center_targets: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Input mean and std, target shift and scale (the shift is zero for a zero prior mean)."""
     tiny = torch.finfo(inputs.dtype).eps ** 0.5
-    return (
-        inputs.mean(0),
-        inputs.std(0).clamp_min(tiny),
-        targets.mean(0),
-        targets.std(0).clamp_min(tiny),
-    )
+    if center_targets:
+        shift, scale = targets.mean(0), targets.std(0)
+    else:
+        shift, scale = torch.zeros_like(targets[0]), targets.pow(2).mean(0).sqrt()
+    return inputs.mean(0), inputs.std(0).clamp_min(tiny), shift, scale.clamp_min(tiny)
 
 
 def _maximise_marginal_likelihood(model: _BatchGP, max_iter: int) -> Tensor:
