@@ -249,5 +249,7 @@ class TestTask:
             get_task("nope")
 
     def test_unknown_parameter(self):
-        with pytest.raises(ValueError, match=r"Unknown cart-pole parameter\(s\) \['pole_mas'\]"):
+        with pytest.raises(
+            ValueError, match=r"Unknown cart-pole parameter\(s\) pole_mas; valid ones are"
+        ):
             make_cartpole_task(pole_mas=0.4)

@@ -19,7 +19,7 @@ def test_unknown_name_lists_the_valid_ones():
 @pytest.mark.parametrize(
     "name, match",
     [
-        ("panda", "Unknown option.*wobble.*valid options are: target, ceiling"),
+        ("panda", r"Unknown panda task option\(s\) wobble; valid ones are: target, ceiling"),
         ("cartpole", "wobble"),
     ],
 )

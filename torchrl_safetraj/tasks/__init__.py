@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import inspect
 
+from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.tasks.base import Task
 
 #: task name -> "module:factory"; modules are imported on first use (the panda task loads
@@ -44,12 +45,7 @@ def get_task(name: str, **kwargs) -> Task:
     factory = getattr(importlib.import_module(module), factory_name)
     options = inspect.signature(factory).parameters
     if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in options.values()):
-        unknown = sorted(set(kwargs) - set(options))
-        if unknown:
-            raise ValueError(
-                f"Unknown option(s) {', '.join(unknown)} for task {name!r}; valid options are: "
-                f"{', '.join(options)}."
-            )
+        reject_unknown(kwargs, options, what=f"{name} task option")
     return factory(**kwargs)
 
 

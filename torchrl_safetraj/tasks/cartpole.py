@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.tasks.base import Task
 
 DT = 0.08
@@ -94,13 +95,9 @@ class CartPoleParams:
         Raises:
             ValueError: if a keyword is not a field of :class:`CartPoleParams`.
         """
-        valid = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(params) - set(valid))
-        if unknown:
-            raise ValueError(
-                f"Unknown cart-pole parameter(s) {unknown}; valid parameters are: "
-                f"{', '.join(valid)}."
-            )
+        reject_unknown(
+            params, [f.name for f in dataclasses.fields(cls)], what="cart-pole parameter"
+        )
         return cls(**params)
 
     def energy(self, state: Array) -> Array:

@@ -14,6 +14,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
+from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.tasks import TASKS
 
 SAFETY_MODES = ("rejection", "penalty", "none")
@@ -170,13 +171,7 @@ class TrainConfig:
             raise ValueError(
                 f"{source} must be a mapping of option: value, got {type(data).__name__}."
             )
-        valid = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(data) - set(valid))
-        if unknown:
-            raise ValueError(
-                f"{source} has unknown option(s) {', '.join(unknown)}; valid options are: "
-                f"{', '.join(valid)}."
-            )
+        reject_unknown(data, [f.name for f in dataclasses.fields(cls)], what="option", where=source)
         return cls(**data)
 
 
