@@ -196,3 +196,16 @@ def test_lengthscales_stay_above_the_floor_on_noise_targets():
     x = torch.randn(4, 8, requires_grad=True)
     paths(x, torch.randn(4, 2), torch.arange(4)).sum().backward()
     assert torch.isfinite(x.grad).all()
+
+
+def test_refit_with_lengthscales_at_their_floor():
+    """A warm start from length-scales sitting on the floor must stay inside the constraint."""
+    torch.manual_seed(0)
+    obs = torch.randn(60, 8, dtype=torch.float64)
+    act = torch.randn(60, 2, dtype=torch.float64)
+    nxt = obs + torch.randn(60, 8, dtype=torch.float64)
+    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [60])
+    gp = GPDynamics(8, 2).fit(data[:30])
+    assert torch.isclose(gp._normalised_lengthscale().min(), torch.tensor(0.1).double())
+    gp.fit(data)  # raised "out of bounds of its current constraints" before
+    assert (gp._normalised_lengthscale() >= 0.1).all()

@@ -356,12 +356,12 @@ class GPDynamics(nn.Module):
         likelihood = copy.deepcopy(self.likelihood)
         y_ratio = (self.target_std / y_std) ** 2
         with torch.no_grad():
-            lengthscale = covar.base_kernel.lengthscale * self.input_std / x_std
-            covar.base_kernel.lengthscale = lengthscale.clamp_min(self.min_lengthscale + 1e-9)
+            kernel = covar.base_kernel
+            lengthscale = kernel.lengthscale * self.input_std / x_std
+            kernel.lengthscale = _inside(lengthscale, kernel.raw_lengthscale_constraint)
             covar.outputscale = covar.outputscale * y_ratio
-            likelihood.noise = (likelihood.noise * y_ratio.unsqueeze(-1)).clamp_min(
-                likelihood.noise_covar.raw_noise_constraint.lower_bound + 1e-12
-            )
+            noise = likelihood.noise * y_ratio.unsqueeze(-1)
+            likelihood.noise = _inside(noise, likelihood.noise_covar.raw_noise_constraint)
         inducing = None
         if self.num_inducing is not None:
             raw = self.inducing_points.detach() * self.input_std + self.input_mean
@@ -413,6 +413,11 @@ class GPDynamics(nn.Module):
     def extra_repr(self) -> str:
         kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, N={self.num_data}"
+
+
+def _inside(value: Tensor, constraint: gpytorch.constraints.GreaterThan) -> Tensor:
+    """``value`` moved just above the constraint's lower bound (kept in its own dtype)."""
+    return value.clamp_min(float(constraint.lower_bound) * (1 + 1e-6) + 1e-12)
 
 
 def _standardisation(
