@@ -28,12 +28,16 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "num_paths": 30,
         "num_centers": 50,
         "policy_steps": 250,
+        "dtype": "float32",
     },
     "panda": {
         "episodes": 25,
         "num_paths": 20,
         "num_centers": 30,
         "policy_steps": 100,
+        # 50-step panda gradients reach 1e31 (chaotic learned dynamics): finite only in float64,
+        # where clip-norm can still use their direction
+        "dtype": "float64",
     },
 }
 
@@ -65,7 +69,7 @@ class TrainConfig:
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
-    dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
+    dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: M inducing points for a sparse GP (None: exact GP).
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
     # -- the policy and its optimiser ---------------------------------------------------
