@@ -84,13 +84,43 @@ def test_stepper_drops_a_nonfinite_gradient_instead_of_poisoning_the_policy(bad)
     param = torch.nn.Parameter(torch.ones(3))
     optimizer = torch.optim.Adam([param], lr=0.1)
     param.grad = torch.tensor([1.0, bad, 1.0])
-    norm = PolicyStepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
+    stepper = PolicyStepper(UpdateStats())
+    norm = stepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
     assert not math.isfinite(norm) and param.grad is None
     optimizer.step()
     assert torch.equal(param.detach(), torch.ones(3))
     param.grad = torch.tensor([3.0, 4.0, 0.0])  # a finite one is clipped to norm 1
-    assert PolicyStepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
+    assert stepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
     torch.testing.assert_close(param.grad, torch.tensor([0.6, 0.8, 0.0]), rtol=1e-5, atol=1e-6)
+
+
+def test_stepper_keeps_a_large_finite_norm_finite():
+    """TorchRL stores the norm as a float32 tensor; 1e50 must not be counted as non-finite."""
+    param = torch.nn.Parameter(torch.ones(2, dtype=torch.float64))
+    optimizer = torch.optim.Adam([param], lr=0.1)
+    stats = UpdateStats()
+    stepper = PolicyStepper(stats)
+
+    class _Trainer:  # TEST MOCK: the three attributes DefaultOptimizationStepper.step reads
+        clip_grad_norm, clip_norm = True, 1.0
+
+        def __init__(self):
+            self.optimizer = optimizer
+
+        def compute_loss(self, _batch):
+            loss = (param * 1e50).sum()
+            return TensorDict(
+                loss_objective=loss,
+                expected_return=torch.tensor(1.0),
+                frac_rejected=torch.tensor(0.0),
+                resample_attempts=torch.tensor(0.0),
+                num_kept=torch.tensor(2.0),
+            )
+
+    out = stepper.step(_Trainer(), TensorDict())
+    assert out["grad_norm"].dtype == torch.float64 and math.isfinite(float(out["grad_norm"]))
+    assert stats.nonfinite_grads == 0
+    assert not torch.equal(param.detach(), torch.ones(2, dtype=torch.float64))  # it stepped
 
 
 def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():

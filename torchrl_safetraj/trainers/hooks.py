@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import optim
@@ -284,9 +285,8 @@ class PolicyStepper(DefaultOptimizationStepper):
         self.stats = stats
         self.on_step = on_step
 
-    @staticmethod
     def _compute_and_clip_grad_norm(
-        optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
+        self, optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
     ) -> float:
         norm = DefaultOptimizationStepper._compute_and_clip_grad_norm(
             optimizer, clip_grad_norm, clip_norm
@@ -295,10 +295,14 @@ class PolicyStepper(DefaultOptimizationStepper):
             for group in optimizer.param_groups:
                 for param in group["params"]:
                     param.grad = None
+        self._norm = norm
         return norm
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
         out = super().step(trainer, sub_batch)
+        # TorchRL stores the norm with torch.tensor(float): float32, so a finite float64 norm
+        # above 3e38 (panda, 50 steps) would read as inf; keep it in float64
+        out["grad_norm"] = torch.tensor(self._norm, dtype=torch.float64)
         self.stats.add(out)
         if self.on_step is not None:
             self.on_step(out)
