@@ -61,10 +61,12 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
         >>> task = get_task("cartpole")
-        >>> traj = make_real_env(task).rollout(5)
-        >>> m = episode_metrics(task, traj)
-        >>> m["env_steps"], m["violation"] in (0.0, 1.0)
-        (5, True)
+        >>> env = make_real_env(task)
+        >>> _ = env.set_seed(0)
+        >>> no_force = lambda td: td.set("action", torch.zeros(1))  # random forces may exit
+        >>> m = episode_metrics(task, env.rollout(5, no_force))
+        >>> m["env_steps"], m["violation"], m["task_return"] < 0.1
+        (5, 0.0, True)
     """
     obs = episode.get("observation")
     next_obs = episode.get(("next", "observation"))
