@@ -183,14 +183,19 @@ def test_prior_mean_far_from_the_data(center_targets, far_mean):
     assert abs(far.item() - far_mean) < 1e-3
 
 
+def _noise_transitions(n: int) -> TensorDict:
+    """Deltas of pure noise on 8-D states and 2-D actions (seeded)."""
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n, 8, dtype=torch.float64, generator=g)
+    act = torch.randn(n, 2, dtype=torch.float64, generator=g)
+    nxt = obs + torch.randn(n, 8, dtype=torch.float64, generator=g)
+    return TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [n])
+
+
 def test_lengthscales_stay_above_the_floor_on_noise_targets():
     """30 points of pure noise in 10 dimensions: without a floor the length-scales collapse."""
     torch.manual_seed(0)
-    obs = torch.randn(30, 8, dtype=torch.float64)
-    act = torch.randn(30, 2, dtype=torch.float64)
-    nxt = obs + torch.randn(30, 8, dtype=torch.float64)
-    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [30])
-    gp = GPDynamics(8, 2, min_lengthscale=0.1).fit(data)
+    gp = GPDynamics(8, 2, min_lengthscale=0.1).fit(_noise_transitions(30))
     assert (gp._normalised_lengthscale() >= 0.1).all()
     paths = gp.sample_paths(4, dtype=torch.float32)
     x = torch.randn(4, 8, requires_grad=True)
@@ -201,10 +206,7 @@ def test_lengthscales_stay_above_the_floor_on_noise_targets():
 def test_refit_with_lengthscales_at_their_floor():
     """A warm start from length-scales sitting on the floor must stay inside the constraint."""
     torch.manual_seed(0)
-    obs = torch.randn(60, 8, dtype=torch.float64)
-    act = torch.randn(60, 2, dtype=torch.float64)
-    nxt = obs + torch.randn(60, 8, dtype=torch.float64)
-    data = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [60])
+    data = _noise_transitions(60)
     gp = GPDynamics(8, 2).fit(data[:30])
     assert torch.isclose(gp._normalised_lengthscale().min(), torch.tensor(0.1).double())
     gp.fit(data)  # raised "out of bounds of its current constraints" before
