@@ -69,7 +69,7 @@ class _PathEvaluation(torch.autograd.Function):
         update_w = paths.update_weights.index_select(1, path_id)  # (D, B, S)
         arg = paths._phase(z, path_id)
         prior = torch.cos(arg).mul_(prior_w)
-        _, kernel = paths._kernel_row(z)
+        kernel = paths._kernel_row(z)
         update = kernel.mul_(update_w)
         ctx.paths = paths
         if ctx.needs_input_grad[0]:
@@ -132,7 +132,6 @@ class GPSamplePaths(nn.Module):
         for name, value in (
             ("input_scale", input_scale),
             ("input_shift", input_shift),
-            ("support", support),
             ("support_t", support.transpose(-1, -2).contiguous()),
             ("support_half_sq", -0.5 * support.pow(2).sum(-1).unsqueeze(-2)),
             ("update_weights", update_weights),
@@ -145,7 +144,7 @@ class GPSamplePaths(nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.support.dtype
+        return self.support_t.dtype
 
     def forward(self, observation: Tensor, action: Tensor, path_id: Tensor) -> Tensor:
         """Evaluates the sampled deltas.
@@ -194,12 +193,12 @@ class GPSamplePaths(nn.Module):
         """Each output's normalised inputs ``a_d(z)``, ``(D, B, E)``."""
         return z.unsqueeze(0) * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)
 
-    def _kernel_row(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        """Normalised inputs ``a``, ``(D, B, E)``, and ``exp(-||a - X||^2 / 2)``, ``(D, B, S)``."""
+    def _kernel_row(self, z: Tensor) -> Tensor:
+        """``exp(-||a_d(z) - X_d||^2 / 2)``, ``(D, B, S)``."""
         a = self._normalised(z)
         log_k = torch.baddbmm(self.support_half_sq, a, self.support_t)  # a.X - |X|^2 / 2
         log_k.sub_(0.5 * a.pow(2).sum(-1, keepdim=True)).clamp_max_(0.0)
-        return a, log_k.exp_()
+        return log_k.exp_()
 
     def _check_inputs(self, observation: Tensor, action: Tensor, path_id: Tensor) -> None:
         if observation.dim() != 2 or observation.shape[-1] != self.obs_dim:
