@@ -10,8 +10,18 @@ update ``k(., X)(K + s^2 I)^{-1}(y-f(X)-e)``  ``sum_s k(a_d(z), X_ds) v_pds`` (`
 ============================================  ====================================================
 
 ``a_d(z) = (z - input_mean) / (input_std * lengthscale_d)`` is the normalised input of output
-``d``; normalisation, amplitudes and output scaling are folded into the stored tensors when the
-paths are drawn, so evaluating a path is two small GEMMs, a ``cos``, an ``exp`` and two sums.
+``d``. Normalisation, amplitudes and output scaling are folded into the stored tensors when the
+paths are drawn:
+
+* ``basis`` ``(P, E + 1, D F)`` (``P = 1`` if shared): each path's frequencies on the raw input
+  ``z``, with the phases as the last row, so the prior's phases are ``[z, 1] @ basis``;
+* ``support_aug`` ``(D, E + 2, S)``: ``X_d^T`` over a row of ones and a row of
+  ``-|X_ds|^2 / 2``, so ``[a, -|a|^2 / 2, 1] @ support_aug`` is the kernel's exponent
+  ``-|a - X_ds|^2 / 2``; it is scaled by ``log2 e`` and exponentiated by ``exp2``;
+* ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D F)``: ``v`` and ``w``.
+
+A step is therefore a gather per path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2``
+and two sums; with gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
 
 Frequencies are orthogonal random features (each row marginally standard normal, rows of a
 block orthogonal), which keeps the kernel estimate unbiased at lower variance. With
@@ -29,6 +39,7 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 _CHUNK_ELEMENTS = 1 << 22
+_LOG2E = math.log2(math.e)  # exp(x) = exp2(x log2 e); torch's exp2 is the faster kernel
 
 
 def orthogonal_gaussian(
@@ -56,39 +67,28 @@ def orthogonal_gaussian(
 
 
 class _PathEvaluation(torch.autograd.Function):
-    """``delta = target_mean + prior(z) + update(z)`` with a hand-written backward.
+    """``delta = target_mean + prior(z) + update(z)``, with its Jacobian formed in the forward.
 
-    Only ``z`` receives a gradient. When it needs one, the forward keeps the two products the
-    backward needs: ``w * sin(phase)`` ``(B, D F)`` and ``k(a, X) * v`` ``(D, B, S)``, one tensor
-    each per step (autograd would keep the distances, the exponentials and the products).
+    Only ``z`` receives a gradient. When it needs one, the forward also forms the Jacobian
+    ``d delta / d z`` ``(B, D, E)`` from the tensors it already holds and keeps only that, so
+    the backward is one small batched product and a step saves ``B D E`` numbers (autograd
+    would keep the distances, the exponentials and the products).
     """
 
     @staticmethod
     def forward(ctx, z, path_id, paths):
-        prior_w = paths.prior_weights.index_select(0, path_id)  # (B, D*F)
-        update_w = paths.update_weights.index_select(1, path_id)  # (D, B, S)
-        arg = paths._phase(z, path_id)
-        prior = torch.cos(arg).mul_(prior_w)
-        kernel = paths._kernel_row(z)
-        update = kernel.mul_(update_w)
-        ctx.paths = paths
-        if ctx.needs_input_grad[0]:
-            ctx.save_for_backward(z, path_id, arg.sin_().mul_(prior_w), update)
-        out = prior.view(z.shape[0], paths.obs_dim, -1).sum(-1)
-        return out.add_(update.sum(-1).T).add_(paths.target_mean)
+        with_jacobian = ctx.needs_input_grad[0]
+        prior, prior_jac = paths._prior(z, path_id, with_jacobian)
+        update, update_jac = paths._update(z, path_id, with_jacobian)
+        if with_jacobian:
+            ctx.save_for_backward(prior_jac.add_(update_jac.transpose(0, 1)))
+        return prior.add_(update.T).add_(paths.target_mean)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        z, path_id, sin_w, update = ctx.saved_tensors
-        paths = ctx.paths
-        grad_arg = (sin_w.view(*grad_out.shape, -1) * grad_out.unsqueeze(-1)).flatten(1)
-        grad_z = paths._phase_backward(grad_arg.neg_(), path_id)
-        a = paths._normalised(z)
-        weighted = update * grad_out.T.unsqueeze(-1)  # (D, B, S)
-        grad_a = (paths.support_t @ weighted.transpose(1, 2)).transpose(1, 2)  # fast GEMM shape
-        grad_a = grad_a - a * weighted.sum(-1, keepdim=True)
-        return grad_z + torch.einsum("dbe,de->be", grad_a, paths.input_scale), None, None
+        (jacobian,) = ctx.saved_tensors
+        return torch.bmm(grad_out.unsqueeze(1), jacobian).squeeze(1), None, None
 
 
 class GPSamplePaths(nn.Module):
@@ -103,7 +103,7 @@ class GPSamplePaths(nn.Module):
         input_shift: ``input_mean * input_scale``, ``(D, E)``.
         support: data or inducing inputs in normalised units, ``(D, S, E)``.
         update_weights: ``target_std * sigma_f^2 * v``, ``(D, P, S)``.
-        frequencies: raw-input frequencies, ``(E, P, D * F)``, or ``(E, 1, D * F)`` if shared.
+        frequencies: raw-input frequencies, ``(P, E, D * F)``, or ``(1, E, D * F)`` if shared.
         phases: ``(P, D * F)`` (or ``(1, D * F)``).
         prior_weights: ``target_std * sqrt(2 sigma_f^2 / F) * w``, ``(P, D * F)``.
         target_mean: ``(D,)``.
@@ -128,15 +128,15 @@ class GPSamplePaths(nn.Module):
         self.action_dim = action_dim
         self.num_paths = update_weights.shape[1]
         self.num_features = prior_weights.shape[-1] // self.obs_dim
-        self.shared_basis = frequencies.shape[1] == 1 and self.num_paths > 1
+        self.shared_basis = frequencies.shape[0] == 1 and self.num_paths > 1
+        support_t = support.transpose(-1, -2)
+        half_sq = -0.5 * support.pow(2).sum(-1).unsqueeze(-2)
         for name, value in (
             ("input_scale", input_scale),
             ("input_shift", input_shift),
-            ("support_t", support.transpose(-1, -2).contiguous()),
-            ("support_half_sq", -0.5 * support.pow(2).sum(-1).unsqueeze(-2)),
+            ("support_aug", torch.cat([support_t, torch.ones_like(half_sq), half_sq], dim=-2)),
             ("update_weights", update_weights),
-            ("frequencies", frequencies),
-            ("phases", phases),
+            ("basis", torch.cat([frequencies, phases.unsqueeze(-2)], dim=-2)),
             ("prior_weights", prior_weights),
             ("target_mean", target_mean),
         ):
@@ -144,7 +144,7 @@ class GPSamplePaths(nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.support_t.dtype
+        return self.support_aug.dtype
 
     def forward(self, observation: Tensor, action: Tensor, path_id: Tensor) -> Tensor:
         """Evaluates the sampled deltas.
@@ -171,34 +171,46 @@ class GPSamplePaths(nn.Module):
                 "draw more paths with sample_paths(num_paths=...) or fix the ids."
             ) from err
 
-    # -- pieces shared by the forward and the recomputing backward ------------------
-    def _phase(self, z: Tensor, path_id: Tensor) -> Tensor:
-        """``omega . z + b`` for each row's path, ``(B, D * F)``."""
+    # -- the two terms of a path, each with its Jacobian in z if asked --------------
+    def _prior(self, z: Tensor, path_id: Tensor, with_jacobian: bool):
+        """``sum_f w cos(omega . z + b)``, ``(B, D)``, and its Jacobian ``(B, D, E)`` or ``None``."""
+        z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]: the basis's last row is b
         if self.shared_basis:
-            return torch.addmm(self.phases, z, self.frequencies[:, 0])
-        freq = self.frequencies.index_select(1, path_id)  # (E, B, D*F)
-        arg = self.phases.index_select(0, path_id)
-        for e in range(freq.shape[0]):
-            arg.addcmul_(freq[e], z[:, e : e + 1])
-        return arg
+            basis = self.basis[0]  # (E + 1, D*F)
+            arg = z_aug @ basis
+        else:
+            basis = self.basis.index_select(0, path_id)  # (B, E + 1, D*F)
+            arg = torch.bmm(z_aug.unsqueeze(1), basis).squeeze(1)
+        weights = self.prior_weights.index_select(0, path_id).view(z.shape[0], self.obs_dim, -1)
+        prior = torch.cos(arg).view_as(weights).mul_(weights).sum(-1)
+        if not with_jacobian:
+            return prior, None
+        sin_w = arg.sin_().view_as(weights).mul_(weights)  # -d prior / d arg, (B, D, F)
+        freq = basis[..., : z.shape[1], :].unflatten(-1, weights.shape[1:])  # ([B,] E, D, F)
+        if self.shared_basis:  # one GEMM per output
+            jacobian = torch.bmm(sin_w.transpose(0, 1), freq.permute(1, 2, 0)).transpose(0, 1)
+        else:
+            jacobian = torch.linalg.vecdot(freq, sin_w.unsqueeze(1)).transpose(1, 2)
+        return prior, jacobian.neg_()
 
-    def _phase_backward(self, grad_arg: Tensor, path_id: Tensor) -> Tensor:
-        """Vector-Jacobian product of :meth:`_phase` with respect to ``z``, ``(B, E)``."""
-        if self.shared_basis:
-            return grad_arg @ self.frequencies[:, 0].T
-        freq = self.frequencies.index_select(1, path_id)
-        return (freq * grad_arg).sum(-1).T
+    def _update(self, z: Tensor, path_id: Tensor, with_jacobian: bool):
+        """``sum_s k(a_d(z), X_ds) v_pds``, ``(D, B)``, and its Jacobian ``(D, B, E)`` or ``None``.
 
-    def _normalised(self, z: Tensor) -> Tensor:
-        """Each output's normalised inputs ``a_d(z)``, ``(D, B, E)``."""
-        return z.unsqueeze(0) * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)
-
-    def _kernel_row(self, z: Tensor) -> Tensor:
-        """``exp(-||a_d(z) - X_d||^2 / 2)``, ``(D, B, S)``."""
-        a = self._normalised(z)
-        log_k = torch.baddbmm(self.support_half_sq, a, self.support_t)  # a.X - |X|^2 / 2
-        log_k.sub_(0.5 * a.pow(2).sum(-1, keepdim=True)).clamp_max_(0.0)
-        return log_k.exp_()
+        The exponent ``a.X - |a|^2 / 2 - |X|^2 / 2`` (in base 2) is one GEMM against
+        ``support_aug``.
+        """
+        a = z * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)  # a_d(z), (D, B, E)
+        half_sq = torch.linalg.vecdot(a, a).mul_(-0.5).unsqueeze(-1)
+        a_aug = torch.cat([a, half_sq, half_sq.new_ones(()).expand_as(half_sq)], dim=-1)
+        weighted = torch.bmm(a_aug.mul_(_LOG2E), self.support_aug).exp2_()  # k(a, X), (D, B, S)
+        weighted.mul_(self.update_weights.index_select(1, path_id))  # k(a, X) * v
+        update = weighted.sum(-1)
+        if not with_jacobian:
+            return update, None
+        dim = a.shape[-1]  # d update / d a = sum_s k v (X_s - a)
+        jac_a = torch.bmm(self.support_aug[:, :dim], weighted.transpose(1, 2)).transpose(1, 2)
+        jac_a.sub_(a * update.unsqueeze(-1))  # (the transposed product is the fast GEMM shape)
+        return update, jac_a.mul_(self.input_scale.unsqueeze(1))
 
     def _check_inputs(self, observation: Tensor, action: Tensor, path_id: Tensor) -> None:
         if observation.dim() != 2 or observation.shape[-1] != self.obs_dim:
@@ -282,7 +294,7 @@ def draw_paths(
         input_shift=input_shift,
         support=support,
         update_weights=v.permute(0, 2, 1) * (target_std * posterior.outputscale)[:, None, None],
-        frequencies=frequencies.permute(3, 0, 1, 2).flatten(2),
+        frequencies=frequencies.permute(0, 3, 1, 2).flatten(2),
         phases=phase.flatten(1),
         prior_weights=(weights * (target_std * amplitude)[:, None]).flatten(1),
         target_mean=target_mean,
