@@ -123,6 +123,57 @@ def test_stepper_keeps_a_large_finite_norm_finite():
     assert not torch.equal(param.detach(), torch.ones(2, dtype=torch.float64))  # it stepped
 
 
+class _ThresholdTrainer:
+    """TEST MOCK: the attributes DefaultOptimizationStepper.step reads. Its loss pushes the
+    parameter up, and its imagined rollouts keep a trajectory only while the parameter is
+    below 1 (as a policy that pushes the cart harder and harder would)."""
+
+    clip_grad_norm, clip_norm = True, 1.0
+
+    def __init__(self, param):
+        self.param = param
+        self.optimizer = torch.optim.SGD([param], lr=0.4)
+
+    def compute_loss(self, _batch):
+        kept = float(self.param.detach()) < 1.0
+        loss = -self.param.sum() if kept else self.param.new_zeros((), requires_grad=True)
+        return TensorDict(
+            loss_objective=loss,
+            expected_return=torch.tensor(1.0),
+            frac_rejected=torch.tensor(0.0 if kept else 1.0),
+            resample_attempts=torch.tensor(0.0 if kept else 10.0),
+            num_kept=torch.tensor(2.0 if kept else 0.0),
+        )
+
+
+def test_stepper_undoes_a_step_into_the_all_rejected_region():
+    param = torch.nn.Parameter(torch.tensor([0.5]))
+    trainer = _ThresholdTrainer(param)
+    stats = UpdateStats()
+    stepper = PolicyStepper(stats)
+    values = []
+    for _ in range(4):
+        stepper.step(trainer, TensorDict())
+        values.append(float(param.detach()))
+    # 0.5 kept -> 0.9; 0.9 kept -> 1.3; 1.3 keeps nothing -> back to 0.9, the last value
+    # that kept some; 0.9 kept -> 1.3 again
+    assert values == pytest.approx([0.9, 1.3, 0.9, 1.3], abs=1e-5)
+    assert stats.skipped == 1
+
+
+def test_stepper_forgets_the_previous_update_at_the_first_step():
+    param = torch.nn.Parameter(torch.tensor([0.5]))
+    trainer = _ThresholdTrainer(param)
+    stats = UpdateStats()
+    stepper = PolicyStepper(stats)
+    stepper.step(trainer, TensorDict())  # 0.5 kept -> 0.9
+    stats.reset()  # a new update (ModelRefit resets the statistics)
+    with torch.no_grad():
+        param.fill_(2.0)  # rejected from the start: nothing of this update to go back to
+    stepper.step(trainer, TensorDict())
+    assert float(param.detach()) == 2.0 and stats.skipped == 1
+
+
 def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.Adam([param], lr=0.01)

@@ -271,6 +271,15 @@ class PolicyStepper(DefaultOptimizationStepper):
     drops the gradient instead of letting ``clip_grad_norm_`` turn every parameter into NaN:
     Adam then skips the step. Such steps are counted in ``nonfinite_grads``.
 
+    **No step leaves the policy where every imagined trajectory is rejected.** The rejection
+    estimator averages the kept trajectories only, so an Adam step can move the policy to
+    parameters whose rollouts (re-draws included) keep none; from there no gradient exists
+    and, without this rule, the rest of the update and every later one are skipped (measured
+    on the cart-pole: docs/train.md). When a step keeps no trajectory, the parameters go back
+    to the last ones of this update whose rollout kept some, and the next step starts from
+    there with fresh samples. The first step of an update (``stats.steps == 0``) forgets the
+    previous update's parameters.
+
     Args:
         stats: where each step's outputs go.
         on_step: called with each step's detached outputs (progress display).
@@ -284,6 +293,7 @@ class PolicyStepper(DefaultOptimizationStepper):
         super().__init__(loss_components=["loss_objective"])
         self.stats = stats
         self.on_step = on_step
+        self._last_kept: list[torch.Tensor] | None = None
 
     def _compute_and_clip_grad_norm(
         self, optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
@@ -299,7 +309,17 @@ class PolicyStepper(DefaultOptimizationStepper):
         return norm
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
+        if self.stats.steps == 0:
+            self._last_kept = None
+        evaluated = [p.detach().clone() for p in params]
         out = super().step(trainer, sub_batch)
+        if float(out["num_kept"]) > 0:
+            self._last_kept = evaluated
+        elif self._last_kept is not None:
+            with torch.no_grad():
+                for param, kept in zip(params, self._last_kept, strict=True):
+                    param.copy_(kept)
         # TorchRL stores the norm with torch.tensor(float): float32, so a finite float64 norm
         # above 3e38 (panda, 50 steps) would read as inf; keep it in float64
         out["grad_norm"] = torch.tensor(self._norm, dtype=torch.float64)
