@@ -124,6 +124,15 @@ def test_float32_paths_match_float64(exact_gp, test_inputs):
     assert ((out32.double() - out64).abs() / scale).max() < 1e-4
 
 
+def test_state_dict_round_trip(exact_gp, test_inputs):
+    obs, act = test_inputs
+    pid = torch.arange(6) % 4
+    source = exact_gp.sample_paths(4, generator=torch.Generator().manual_seed(0))
+    target = exact_gp.sample_paths(4, generator=torch.Generator().manual_seed(1))
+    target.load_state_dict(source.state_dict())
+    assert torch.equal(target(obs, act, pid), source(obs, act, pid))
+
+
 def test_bad_inputs_name_the_problem(exact_gp, test_inputs):
     obs, act = test_inputs
     paths = exact_gp.sample_paths(3)

@@ -15,13 +15,15 @@ paths are drawn:
 
 * ``basis`` ``(P, E + 1, D F)`` (``P = 1`` if shared): each path's frequencies on the raw input
   ``z``, with the phases as the last row, so the prior's phases are ``[z, 1] @ basis``;
-* ``support_aug`` ``(D, E + 2, S)``: ``X_d^T`` over a row of ones and a row of
-  ``-|X_ds|^2 / 2``, so ``[a, -|a|^2 / 2, 1] @ support_aug`` is the kernel's exponent
-  ``-|a - X_ds|^2 / 2``; it is scaled by ``log2 e`` and exponentiated by ``exp2``;
-* ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D F)``: ``v`` and ``w``.
+* ``input_scale`` and ``input_offset`` ``(D, 1, E + 1)``: ``[z, 1] * input_scale + input_offset``
+  is ``[a_d(z), 1]``;
+* ``support_aug`` ``(D, E + 2, S)``: ``log2(e)`` times ``X_d^T`` over a row of
+  ``(1 - |X_ds|^2) / 2`` and a row of ``-1/2``, so ``[a, 1, |a|^2 + 1] @ support_aug`` is the
+  kernel's exponent ``-|a - X_ds|^2 / 2`` in base 2, for ``exp2``; ``support_t`` is ``X_d^T``;
+* ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D, F)``: ``v`` and ``w``.
 
-A step is therefore a gather per path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2``
-and two sums; with gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
+A step is a gather of each path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2`` and two
+sums. With gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
 
 Frequencies are orthogonal random features (each row marginally standard normal, rows of a
 block orthogonal), which keeps the kernel estimate unbiased at lower variance. With
@@ -69,26 +71,27 @@ def orthogonal_gaussian(
 class _PathEvaluation(torch.autograd.Function):
     """``delta = target_mean + prior(z) + update(z)``, with its Jacobian formed in the forward.
 
-    Only ``z`` receives a gradient. When it needs one, the forward also forms the Jacobian
-    ``d delta / d z`` ``(B, D, E)`` from the tensors it already holds and keeps only that, so
-    the backward is one small batched product and a step saves ``B D E`` numbers (autograd
-    would keep the distances, the exponentials and the products).
+    Only ``z`` receives a gradient. When it needs one, the forward also forms the transposed
+    Jacobian ``(d delta / d z)^T`` ``(B, E, D)`` from the tensors it already holds and keeps
+    only that, so the backward is one small batched product and a step saves ``B E D`` numbers
+    (autograd would keep the distances, the exponentials and the products).
     """
 
     @staticmethod
     def forward(ctx, z, path_id, paths):
         with_jacobian = ctx.needs_input_grad[0]
-        prior, prior_jac = paths._prior(z, path_id, with_jacobian)
-        update, update_jac = paths._update(z, path_id, with_jacobian)
+        z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]
+        prior, minus_prior_jac = paths._prior(z_aug, path_id, with_jacobian)
+        update, update_jac = paths._update(z_aug, path_id, with_jacobian)
         if with_jacobian:
-            ctx.save_for_backward(prior_jac.add_(update_jac.transpose(0, 1)))
-        return prior.add_(update.T).add_(paths.target_mean)
+            ctx.save_for_backward(update_jac.permute(1, 2, 0).sub_(minus_prior_jac))  # (B, E, D)
+        return prior.add_(update.t()).add_(paths.target_mean)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        (jacobian,) = ctx.saved_tensors
-        return torch.bmm(grad_out.unsqueeze(1), jacobian).squeeze(1), None, None
+        (jacobian_t,) = ctx.saved_tensors
+        return torch.bmm(jacobian_t, grad_out.unsqueeze(-1)).squeeze(-1), None, None
 
 
 class GPSamplePaths(nn.Module):
@@ -130,14 +133,16 @@ class GPSamplePaths(nn.Module):
         self.num_features = prior_weights.shape[-1] // self.obs_dim
         self.shared_basis = frequencies.shape[0] == 1 and self.num_paths > 1
         support_t = support.transpose(-1, -2)
-        half_sq = -0.5 * support.pow(2).sum(-1).unsqueeze(-2)
+        half_sq = 0.5 * support.pow(2).sum(-1).unsqueeze(-2)  # (D, 1, S)
+        exponent_rows = [support_t, 0.5 - half_sq, torch.full_like(half_sq, -0.5)]
         for name, value in (
-            ("input_scale", input_scale),
-            ("input_shift", input_shift),
-            ("support_aug", torch.cat([support_t, torch.ones_like(half_sq), half_sq], dim=-2)),
+            ("input_scale", nn.functional.pad(input_scale, (0, 1)).unsqueeze(1)),
+            ("input_offset", nn.functional.pad(-input_shift, (0, 1), value=1.0).unsqueeze(1)),
+            ("support_t", support_t),
+            ("support_aug", _LOG2E * torch.cat(exponent_rows, dim=-2)),
             ("update_weights", update_weights),
             ("basis", torch.cat([frequencies, phases.unsqueeze(-2)], dim=-2)),
-            ("prior_weights", prior_weights),
+            ("prior_weights", prior_weights.unflatten(-1, (self.obs_dim, -1))),
             ("target_mean", target_mean),
         ):
             self.register_buffer(name, value.contiguous())
@@ -171,46 +176,43 @@ class GPSamplePaths(nn.Module):
                 "draw more paths with sample_paths(num_paths=...) or fix the ids."
             ) from err
 
-    # -- the two terms of a path, each with its Jacobian in z if asked --------------
-    def _prior(self, z: Tensor, path_id: Tensor, with_jacobian: bool):
-        """``sum_f w cos(omega . z + b)``, ``(B, D)``, and its Jacobian ``(B, D, E)`` or ``None``."""
-        z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]: the basis's last row is b
+    # -- the two terms of a path at z_aug = [z, 1], each with its Jacobian if asked --
+    def _prior(self, z_aug: Tensor, path_id: Tensor, with_jacobian: bool):
+        """``sum_f w cos(omega . z + b)``, ``(B, D)``, and minus its Jacobian ``(B, E, D)`` (or None)."""
+        weights = self.prior_weights.index_select(0, path_id)  # (B, D, F)
         if self.shared_basis:
             basis = self.basis[0]  # (E + 1, D*F)
             arg = z_aug @ basis
         else:
             basis = self.basis.index_select(0, path_id)  # (B, E + 1, D*F)
-            arg = torch.bmm(z_aug.unsqueeze(1), basis).squeeze(1)
-        weights = self.prior_weights.index_select(0, path_id).view(z.shape[0], self.obs_dim, -1)
-        prior = torch.cos(arg).view_as(weights).mul_(weights).sum(-1)
+            arg = torch.bmm(z_aug.unsqueeze(1), basis)
+        prior = torch.linalg.vecdot(torch.cos(arg).view_as(weights), weights)
         if not with_jacobian:
             return prior, None
         sin_w = arg.sin_().view_as(weights).mul_(weights)  # -d prior / d arg, (B, D, F)
-        freq = basis[..., : z.shape[1], :].unflatten(-1, weights.shape[1:])  # ([B,] E, D, F)
+        freq = basis[..., :-1, :].unflatten(-1, weights.shape[1:])  # ([B,] E, D, F)
         if self.shared_basis:  # one GEMM per output
-            jacobian = torch.bmm(sin_w.transpose(0, 1), freq.permute(1, 2, 0)).transpose(0, 1)
-        else:
-            jacobian = torch.linalg.vecdot(freq, sin_w.unsqueeze(1)).transpose(1, 2)
-        return prior, jacobian.neg_()
+            return prior, torch.bmm(sin_w.transpose(0, 1), freq.permute(1, 2, 0)).permute(1, 2, 0)
+        return prior, torch.linalg.vecdot(freq, sin_w.unsqueeze(1))
 
-    def _update(self, z: Tensor, path_id: Tensor, with_jacobian: bool):
-        """``sum_s k(a_d(z), X_ds) v_pds``, ``(D, B)``, and its Jacobian ``(D, B, E)`` or ``None``.
+    def _update(self, z_aug: Tensor, path_id: Tensor, with_jacobian: bool):
+        """``sum_s k(a_d(z), X_ds) v_pds``, ``(D, B)``, and its Jacobian ``(D, B, E)`` (or None).
 
-        The exponent ``a.X - |a|^2 / 2 - |X|^2 / 2`` (in base 2) is one GEMM against
-        ``support_aug``.
+        ``[a, 1, |a|^2 + 1] @ support_aug`` is the kernel's exponent ``-|a - X_ds|^2 / 2`` in
+        base 2, one GEMM.
         """
-        a = z * self.input_scale.unsqueeze(1) - self.input_shift.unsqueeze(1)  # a_d(z), (D, B, E)
-        half_sq = torch.linalg.vecdot(a, a).mul_(-0.5).unsqueeze(-1)
-        a_aug = torch.cat([a, half_sq, half_sq.new_ones(()).expand_as(half_sq)], dim=-1)
-        weighted = torch.bmm(a_aug.mul_(_LOG2E), self.support_aug).exp2_()  # k(a, X), (D, B, S)
+        a_one = torch.addcmul(self.input_offset, z_aug, self.input_scale)  # [a_d(z), 1]
+        a_aug = torch.cat([a_one, torch.linalg.vecdot(a_one, a_one).unsqueeze(-1)], dim=-1)
+        weighted = torch.bmm(a_aug, self.support_aug).exp2_()  # k(a, X), (D, B, S)
         weighted.mul_(self.update_weights.index_select(1, path_id))  # k(a, X) * v
         update = weighted.sum(-1)
         if not with_jacobian:
             return update, None
-        dim = a.shape[-1]  # d update / d a = sum_s k v (X_s - a)
-        jac_a = torch.bmm(self.support_aug[:, :dim], weighted.transpose(1, 2)).transpose(1, 2)
-        jac_a.sub_(a * update.unsqueeze(-1))  # (the transposed product is the fast GEMM shape)
-        return update, jac_a.mul_(self.input_scale.unsqueeze(1))
+        # d update / d a = sum_s k v (X_s - a); (X^T (k v)^T)^T is the fast GEMM shape
+        dim = self.support_t.shape[1]
+        jac_a = torch.bmm(self.support_t, weighted.transpose(1, 2)).transpose(1, 2)
+        jac_a.addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
+        return update, jac_a.mul_(self.input_scale[..., :dim])
 
     def _check_inputs(self, observation: Tensor, action: Tensor, path_id: Tensor) -> None:
         if observation.dim() != 2 or observation.shape[-1] != self.obs_dim:
