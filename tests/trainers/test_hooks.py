@@ -14,6 +14,7 @@ from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
     METRIC_COLUMNS,
     EpisodeLog,
+    LastSafePolicy,
     LRDecay,
     ModelRefit,
     PolicyStepper,
@@ -69,6 +70,7 @@ def test_update_stats_summary():
         "frac_rejected": pytest.approx(1.25 / 3),
         "resample_attempts": 11.0,
         "skipped_updates": 1,
+        "safe_fallbacks": 0,
         "grad_norm": pytest.approx(2.0),
         "nonfinite_grads": 0,
     }
@@ -221,6 +223,71 @@ def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
         stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):  # two skipped steps in a row
         refit.start_states(TensorDict())
+
+
+def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
+    policy = torch.nn.Linear(2, 1)
+    memory = LastSafePolicy(policy)
+    assert not memory.restore()  # nothing safe yet
+    with torch.no_grad():
+        policy.weight.fill_(1.0)
+    memory.record({"phase": "random", "violation": 0.0})  # random actions: not this policy
+    memory.record({"phase": "policy", "violation": 1.0})  # broke the constraint
+    assert memory.saved is None
+    memory.record({"phase": "policy", "violation": 0.0})
+    with torch.no_grad():
+        policy.weight.fill_(5.0)
+    assert memory.restore() and torch.equal(policy.weight, torch.ones(1, 2))
+    copy = LastSafePolicy(torch.nn.Linear(2, 1))
+    copy.load_state_dict(memory.state_dict())
+    assert copy.restore() and torch.equal(copy.policy.weight, torch.ones(1, 2))
+
+
+def _refit_with_fallback(fallback):
+    state = RunState(random_episodes=1, episodes=2)
+    state.episodes_done = 1
+    stats = UpdateStats()
+    refit = ModelRefit(
+        state=state,
+        gp=None,
+        replay_buffer=None,
+        model_env=None,
+        task=get_task("cartpole"),
+        fixed_samples=False,
+        skip_patience=2,
+        stats=stats,
+        fallback=fallback,
+    )
+    refit.start = TensorDict(batch_size=[4])
+    return refit, stats
+
+
+def test_start_states_fall_back_once_when_the_update_kept_nothing():
+    calls = []
+    refit, stats = _refit_with_fallback(lambda: calls.append(1) or True)
+    for _ in range(2):
+        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    assert refit.start_states(TensorDict()).batch_size == (4,)  # fell back, goes on
+    assert calls == [1] and stats.summary()["safe_fallbacks"] == 1
+    for _ in range(2):
+        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    with pytest.raises(StopIteration):  # the restored policy is rejected too: once only
+        refit.start_states(TensorDict())
+    assert calls == [1]
+
+
+@pytest.mark.parametrize("restored", [True, False])
+def test_start_states_do_not_fall_back_after_a_kept_step_or_without_a_safe_policy(restored):
+    calls = []
+    refit, stats = _refit_with_fallback(lambda: calls.append(1) or False)
+    if restored:  # a kept step: PolicyStepper's undo applies, not the fallback
+        refit.fallback = lambda: calls.append(1) or True
+        stats.add(_loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))
+    for _ in range(2):
+        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    with pytest.raises(StopIteration):
+        refit.start_states(TensorDict())
+    assert calls == ([] if restored else [1]) and stats.safe_fallbacks == 0
 
 
 def test_episode_log_joins_the_episode_and_the_preceding_update():

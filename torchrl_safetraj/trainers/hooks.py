@@ -16,6 +16,11 @@ Trainer stage               here
 ``post_steps_log``          :class:`PolicyEvaluation`: time the update, plots, GIF
 ==========================  ====================================================================
 
+Two rules keep rejection sampling from freezing the policy where every imagined trajectory
+is rejected: :class:`PolicyStepper` undoes a step that leads there, and an update rejected
+from its first step restarts from :class:`LastSafePolicy` (the last learned policy that ran
+a real episode without violation).
+
 The first ``J`` episodes are collected by :class:`WarmupPolicy` with uniform random actions
 (they pre-train the GP); no policy step runs until they are in. After the last episode no
 update runs: the loop asks the Trainer to stop, which writes the final checkpoint.
@@ -52,6 +57,7 @@ METRIC_COLUMNS = (
     "frac_rejected",
     "resample_attempts",
     "skipped_updates",
+    "safe_fallbacks",
     "grad_norm",
     "nonfinite_grads",
     "gp_fit_s",
@@ -151,6 +157,7 @@ class UpdateStats:
         self.steps = 0
         self.skipped = 0
         self.consecutive_skipped = 0
+        self.safe_fallbacks = 0
         self.expected_return = math.nan
         self.frac_rejected = 0.0
         self.resample_attempts = 0.0
@@ -179,6 +186,7 @@ class UpdateStats:
             "frac_rejected": self.frac_rejected / n,
             "resample_attempts": self.resample_attempts,
             "skipped_updates": self.skipped,
+            "safe_fallbacks": self.safe_fallbacks,
             "grad_norm": self.grad_norm / max(self.steps - self.nonfinite_grads, 1),
             "nonfinite_grads": self.nonfinite_grads,
         }
@@ -199,6 +207,10 @@ class ModelRefit(TrainerHookBase):
             policy cannot change, so the next real episode's data is the way forward.
         stats: the update's :class:`UpdateStats`, reset here.
         on_start: called with the GP fit time once the model is ready (progress display).
+        fallback: called once per update when its first ``skip_patience`` steps kept no
+            trajectory (the model rejects the current policy from every start); returns
+            whether it replaced the policy (e.g. :meth:`LastSafePolicy.restore`), in which
+            case the update goes on from the replacement instead of ending.
     """
 
     def __init__(
@@ -213,6 +225,7 @@ class ModelRefit(TrainerHookBase):
         skip_patience: int,
         stats: UpdateStats,
         on_start: Callable[[float], None] | None = None,
+        fallback: Callable[[], bool] | None = None,
     ) -> None:
         self.state = state
         self.gp = gp
@@ -224,6 +237,7 @@ class ModelRefit(TrainerHookBase):
         self.skip_patience = skip_patience
         self.stats = stats
         self.on_start = on_start
+        self.fallback = fallback
         self.start: TensorDict | None = None
         self.started = 0.0
 
@@ -252,16 +266,67 @@ class ModelRefit(TrainerHookBase):
 
         Raises:
             StopIteration: when no update follows this episode, or after ``skip_patience``
-                consecutive skipped steps (the Trainer's signal to end the optimisation
-                loop; a ``None`` would pass the episode itself on).
+                consecutive skipped steps that ``fallback`` does not resolve (the Trainer's
+                signal to end the optimisation loop; a ``None`` would pass the episode itself
+                on).
         """
-        if not self.state.updating or self.stats.consecutive_skipped >= self.skip_patience:
+        stats = self.stats
+        if not self.state.updating:
             raise StopIteration
+        if stats.consecutive_skipped >= self.skip_patience:
+            nothing_kept = stats.skipped == stats.steps
+            if not (nothing_kept and stats.safe_fallbacks == 0 and self._fall_back()):
+                raise StopIteration
         return self.start.clone()
+
+    def _fall_back(self) -> bool:
+        if self.fallback is None or not self.fallback():
+            return False
+        self.stats.safe_fallbacks += 1
+        self.stats.consecutive_skipped = 0
+        return True
 
     def register(self, trainer: Trainer, name: str = "model_refit") -> None:
         trainer.register_op("pre_optim_steps", self)
         trainer.register_op("process_optim_batch", self.start_states)
+
+
+class LastSafePolicy(TrainerHookBase):
+    """The parameters of the last learned policy that ran a real episode without violation.
+
+    The way out of the state no policy step can leave: when the model rejects the current
+    policy from every start (after a real episode broke the constraint, its data make the
+    model sure of it), the update starts again from the last policy that the *real* system
+    showed to be safe (:class:`ModelRefit`'s ``fallback``). Checkpointed with the Trainer.
+
+    Args:
+        policy: the policy module whose ``state_dict`` is kept and restored.
+    """
+
+    def __init__(self, policy: torch.nn.Module) -> None:
+        self.policy = policy
+        self.saved: dict[str, torch.Tensor] | None = None
+
+    def record(self, row: dict) -> None:
+        """Keeps the policy's parameters if ``row`` (a metrics row) is a safe learned episode."""
+        if row["phase"] == "policy" and not row["violation"]:
+            self.saved = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+
+    def restore(self) -> bool:
+        """Loads the kept parameters into the policy; ``False`` if there are none yet."""
+        if self.saved is None:
+            return False
+        self.policy.load_state_dict(self.saved)
+        return True
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"saved": self.saved}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.saved = state_dict["saved"]
+
+    def register(self, trainer: Trainer, name: str = "last_safe_policy") -> None:
+        trainer.register_module(name, self)
 
 
 class PolicyStepper(DefaultOptimizationStepper):
@@ -431,6 +496,7 @@ class PolicyEvaluation(TrainerHookBase):
 __all__ = [
     "METRIC_COLUMNS",
     "EpisodeLog",
+    "LastSafePolicy",
     "LRDecay",
     "ModelRefit",
     "PolicyEvaluation",

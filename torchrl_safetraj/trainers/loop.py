@@ -43,6 +43,7 @@ from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import evaluate_policy, make_real_env
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
+    LastSafePolicy,
     LRDecay,
     ModelRefit,
     PolicyEvaluation,
@@ -224,6 +225,8 @@ class Run:
         self.lr_decay = LRDecay(
             exp.optimizer, lr=config.lr, decay=config.lr_decay, steps=config.policy_steps
         )
+        self.safe_policy = LastSafePolicy(exp.policy)
+        self.safe_policy.register(trainer)
         self.refit = ModelRefit(
             state=state,
             gp=exp.gp,
@@ -234,6 +237,7 @@ class Run:
             skip_patience=config.skip_patience,
             stats=stats,
             on_start=self._on_update_start,
+            fallback=self.safe_policy.restore,
         )
         self.refit.register(trainer)
         self.lr_decay.register(trainer)
@@ -250,6 +254,7 @@ class Run:
 
     # -- hook callbacks ------------------------------------------------------------------
     def _write_row(self, row: dict) -> None:
+        self.safe_policy.record(row)
         self.run.append_metrics(row)
         log_episode(self.logger, row, step=self.exp.state.episodes_done)
         if self.progress is not None:
