@@ -8,6 +8,7 @@ import torch
 from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
 from torchrl_safetraj.trainers.loop import Run, load_policy
@@ -59,6 +60,16 @@ def test_replay_buffer_and_gp_hold_every_real_transition(finished):
     )
     # the GP was last fitted before the last episode: on all data but that episode
     assert exp.gp.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
+
+
+def test_every_stored_transition_is_one_step_of_the_real_dynamics(finished):
+    """The Trainer re-seeds the env after the collector's first reset; the first stored
+    observation must still be the state the env stepped from (it was a stale one)."""
+    _, _, session, _, _ = finished
+    data = session.exp.replay_buffer[:]
+    obs, act = data["observation"].double(), data["action"].double()
+    stepped = cartpole_step(obs, act, CartPoleParams())
+    torch.testing.assert_close(stepped, data["next", "observation"].double(), atol=1e-6, rtol=0)
 
 
 def test_policy_is_trained_and_runs_in_the_collector(finished):

@@ -218,6 +218,9 @@ class Run:
             checkpoint=Checkpoint(),
             auto_log_optim_steps=False,
         )
+        # Trainer(seed=...) re-seeds the env, which resets it, after the collector's own reset:
+        # without a fresh reset the first stored observation would not be the state stepped from
+        exp.collector.reset()
         trainer.register_op("batch_process", ReplayBufferTrainer(exp.replay_buffer).extend)
         state.register(trainer)
         trainer.register_module("gp", exp.gp)
@@ -249,8 +252,9 @@ class Run:
         if resume:
             trainer.load_from_file(run.checkpoint_path)
             run.truncate_metrics(state.episodes_done)
-            # a fresh env stream for the episodes still to come
+            # a fresh env stream for the episodes still to come (re-seeding resets the env)
             exp.collector.set_seed(config.seed + 1000 * state.episodes_done)
+            exp.collector.reset()
 
     # -- hook callbacks ------------------------------------------------------------------
     def _write_row(self, row: dict) -> None:
