@@ -149,3 +149,21 @@ def test_bad_inputs_name_the_problem(exact_gp, test_inputs):
         paths(obs, act, pid.int())
     with pytest.raises(ValueError, match="torch.float64 like the paths"):
         paths(obs.float(), act.float(), pid)
+
+
+@pytest.mark.parametrize("shared_basis", [False, True])
+def test_gradient_pass_leaves_paths_unchanged(exact_gp, test_inputs, shared_basis):
+    """The Jacobian is formed in place on gathered copies: the stored tensors must not move."""
+    obs, act = test_inputs
+    paths = exact_gp.sample_paths(3, shared_basis=shared_basis)
+    pid = torch.arange(6) % 3
+    before = {name: value.clone() for name, value in paths.state_dict().items()}
+    with torch.no_grad():
+        plain = paths(obs, act, pid)
+    obs = obs.clone().requires_grad_()
+    with_grad = paths(obs, act, pid)
+    with_grad.sum().backward()
+    assert torch.equal(with_grad.detach(), plain)
+    after = paths.state_dict()
+    assert all(torch.equal(after[name], value) for name, value in before.items())
+    assert torch.equal(paths(obs.detach(), act, pid), plain)

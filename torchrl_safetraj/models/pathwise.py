@@ -186,14 +186,14 @@ class GPSamplePaths(nn.Module):
         else:
             basis = self.basis.index_select(0, path_id)  # (B, E + 1, D*F)
             arg = torch.bmm(z_aug.unsqueeze(1), basis)
-        prior = torch.linalg.vecdot(torch.cos(arg).view_as(weights), weights)
+        prior = torch.cos(arg).view_as(weights).mul_(weights).sum(-1)  # products in place
         if not with_jacobian:
             return prior, None
         sin_w = arg.sin_().view_as(weights).mul_(weights)  # -d prior / d arg, (B, D, F)
         freq = basis[..., :-1, :].unflatten(-1, weights.shape[1:])  # ([B,] E, D, F)
         if self.shared_basis:  # one GEMM per output
             return prior, torch.bmm(sin_w.transpose(0, 1), freq.permute(1, 2, 0)).permute(1, 2, 0)
-        return prior, torch.linalg.vecdot(freq, sin_w.unsqueeze(1))
+        return prior, freq.mul_(sin_w.unsqueeze(1)).sum(-1)  # in place on the gathered copy
 
     def _update(self, z_aug: Tensor, path_id: Tensor, with_jacobian: bool):
         """``sum_s k(a_d(z), X_ds) v_pds``, ``(D, B)``, and its Jacobian ``(D, B, E)`` (or None).
