@@ -146,3 +146,17 @@ def test_errors():
         ValueError, match=r"observation must have shape \(\*batch, 3\), got \(2, 4\)"
     ):
         RBFPolicy(3, 1, num_centers=2, low=-1.0, high=1.0)(torch.zeros(2, 4))
+
+
+@pytest.mark.parametrize("bad", [-0.1, math.inf, math.nan, "0.1"])
+def test_init_weight_std_is_checked(bad):
+    with pytest.raises(ValueError, match="init_weight_std must be a finite number >= 0"):
+        RBFPolicy(3, 1, num_centers=4, low=-1.0, high=1.0, init_weight_std=bad)
+
+
+def test_init_weight_std_scales_the_initial_weights():
+    torch.manual_seed(0)
+    wide = RBFPolicy(3, 2, num_centers=4000, low=-1.0, high=1.0, init_weight_std=0.5)
+    assert wide.weights.std().item() == pytest.approx(0.5, rel=0.05)
+    still = RBFPolicy(3, 2, num_centers=8, low=-1.0, high=3.0, init_weight_std=0.0)
+    torch.testing.assert_close(still(torch.randn(5, 3)), torch.ones(5, 2))  # the middle

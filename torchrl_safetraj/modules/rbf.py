@@ -33,9 +33,8 @@ from torch.nn.functional import softplus
 
 from torchrl_safetraj.tasks.base import Task
 
-#: initial length-scale and weight scale, as in the PILCO toolbox's cart-pole settings.
+#: initial length-scale, as in the PILCO toolbox's cart-pole settings.
 _INIT_LENGTHSCALE = 1.0
-_INIT_WEIGHT_STD = 0.1
 
 
 def saturate(z: Tensor) -> Tensor:
@@ -58,6 +57,11 @@ class RBFPolicy(nn.Module):
         high: upper action bound, a float or a tensor of shape ``(U,)``; ``high > low``.
         features: optional map ``(*batch, D) -> (*batch, F)`` applied to the state before
             the kernel (e.g. ``task.features``: sin/cos of angles). ``None`` uses the raw state.
+        init_weight_std: standard deviation of the initial weights (PILCO's 0.1 by default).
+            ``0`` starts from the policy that outputs the middle of the action range; with
+            all centres near ``x_0`` random weights add up to a near-constant action (about
+            6 N on the cart-pole for 50 centres), which rejection sampling can find unsafe
+            from every start (docs/train.md).
 
     Centres start at standard-normal draws in feature space and length-scales at 1; use
     :meth:`for_task` to initialise the centres from a task's initial-state distribution.
@@ -82,6 +86,7 @@ class RBFPolicy(nn.Module):
         low: float | Tensor,
         high: float | Tensor,
         features: Callable[[Tensor], Tensor] | None = None,
+        init_weight_std: float = 0.1,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -91,6 +96,10 @@ class RBFPolicy(nn.Module):
         ):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"RBFPolicy: {name} must be a positive int, got {value!r}.")
+        if not (isinstance(init_weight_std, (int, float)) and 0 <= init_weight_std < math.inf):
+            raise ValueError(
+                f"RBFPolicy: init_weight_std must be a finite number >= 0, got {init_weight_std!r}."
+            )
         low_t = torch.as_tensor(low, dtype=torch.get_default_dtype()).expand(action_dim)
         high_t = torch.as_tensor(high, dtype=torch.get_default_dtype()).expand(action_dim)
         if not bool((high_t > low_t).all()):
@@ -110,10 +119,10 @@ class RBFPolicy(nn.Module):
         self.raw_lengthscale = nn.Parameter(
             torch.full((action_dim, feature_dim), _inverse_softplus(_INIT_LENGTHSCALE))
         )
-        self.weights = nn.Parameter(_INIT_WEIGHT_STD * torch.randn(action_dim, num_centers))
+        self.weights = nn.Parameter(init_weight_std * torch.randn(action_dim, num_centers))
 
     @classmethod
-    def for_task(cls, task: Task, *, num_centers: int) -> RBFPolicy:
+    def for_task(cls, task: Task, *, num_centers: int, init_weight_std: float = 0.1) -> RBFPolicy:
         """Builds the policy for ``task``: its features, action bounds and initial states.
 
         As in PILCO, the centres of every action network are independent draws from the
@@ -123,12 +132,16 @@ class RBFPolicy(nn.Module):
             task: the task (its ``features``, ``action_low`` / ``action_high`` and
                 ``initial_distribution`` are used).
             num_centers: number of RBF centres per action dimension.
+            init_weight_std: standard deviation of the initial weights (see the class).
 
         Examples:
             >>> from torchrl_safetraj.tasks import get_task
             >>> policy = RBFPolicy.for_task(get_task("cartpole"), num_centers=20)
             >>> policy.centers.shape  # (U, N_c, F): sin/cos features of the angle
             torch.Size([1, 20, 5])
+            >>> still = RBFPolicy.for_task(get_task("cartpole"), num_centers=20, init_weight_std=0)
+            >>> still(torch.randn(3, 4)).abs().max().item()  # no force anywhere
+            0.0
         """
         policy = cls(
             task.obs_dim,
@@ -137,6 +150,7 @@ class RBFPolicy(nn.Module):
             low=task.action_low,
             high=task.action_high,
             features=task.features,
+            init_weight_std=init_weight_std,
         )
         x0 = task.initial_distribution().sample((task.action_dim, num_centers))
         with torch.no_grad():

@@ -74,6 +74,7 @@ class TrainConfig:
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
+    init_weight_std: float = 0.1  #: std of the initial RBF weights (PILCO; 0: zero action).
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
@@ -147,6 +148,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
+        if not _is_number(self.init_weight_std) or self.init_weight_std < 0:
+            raise ValueError(
+                f"init_weight_std must be a number >= 0, got {self.init_weight_std!r}."
+            )
         if not _is_number(self.lr_decay) or not 0 < self.lr_decay <= 1:
             raise ValueError(f"lr_decay must be a number in (0, 1], got {self.lr_decay!r}.")
         for name in ("fixed_samples", "video", "progress"):
