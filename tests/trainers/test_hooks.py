@@ -201,8 +201,8 @@ def test_warmup_policy_is_random_then_the_actor():
     assert policy(td.clone())["action"].item() == 3.0
 
 
-def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
-    state = RunState(random_episodes=1, episodes=1)
+def _refit(state: RunState, fallback=None) -> tuple[ModelRefit, UpdateStats]:
+    """A ModelRefit for its ``start_states`` alone (no GP, buffer or env needed), patience 2."""
     stats = UpdateStats()
     refit = ModelRefit(
         state=state,
@@ -213,11 +213,18 @@ def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
         fixed_samples=False,
         skip_patience=2,
         stats=stats,
+        fallback=fallback,
     )
+    refit.start = TensorDict(batch_size=[4])
+    return refit, stats
+
+
+def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
+    state = RunState(random_episodes=1, episodes=1)
+    refit, stats = _refit(state)
     with pytest.raises(StopIteration):  # still collecting the random episode
         refit.start_states(TensorDict())
     state.episodes_done = 1
-    refit.start = TensorDict(batch_size=[4])
     assert refit.start_states(TensorDict()).batch_size == (4,)
     for _ in range(2):
         stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
@@ -245,21 +252,8 @@ def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
 
 def _refit_with_fallback(fallback):
     state = RunState(random_episodes=1, episodes=2)
-    state.episodes_done = 1
-    stats = UpdateStats()
-    refit = ModelRefit(
-        state=state,
-        gp=None,
-        replay_buffer=None,
-        model_env=None,
-        task=get_task("cartpole"),
-        fixed_samples=False,
-        skip_patience=2,
-        stats=stats,
-        fallback=fallback,
-    )
-    refit.start = TensorDict(batch_size=[4])
-    return refit, stats
+    state.episodes_done = 1  # the update after the random episode
+    return _refit(state, fallback)
 
 
 def test_start_states_fall_back_once_when_the_update_kept_nothing():
