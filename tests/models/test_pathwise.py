@@ -124,6 +124,31 @@ def test_float32_paths_match_float64(exact_gp, test_inputs):
     assert ((out32.double() - out64).abs() / scale).max() < 1e-4
 
 
+@pytest.mark.parametrize("model", ["exact_gp", "sparse_gp"])
+@pytest.mark.parametrize("shared_basis", [False, True])
+def test_float32_draw_is_as_accurate_as_a_cast_float64_draw(model, shared_basis, request):
+    """A float32 draw evaluates its features at the data in float32, at no loss of accuracy."""
+    gp = request.getfixturevalue(model)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(200, 2, dtype=torch.float64, generator=g)
+    act = torch.randn(200, 1, dtype=torch.float64, generator=g)
+    pid = torch.arange(200) % 16
+
+    def draw(dtype):
+        gen = torch.Generator().manual_seed(5)
+        return gp.sample_paths(16, shared_basis=shared_basis, dtype=dtype, generator=gen)
+
+    out64 = draw(torch.float64)(obs, act, pid)
+    scale = gp.outputscale.sqrt()
+
+    def error(paths):
+        assert paths.update_weights.dtype == torch.float32
+        return ((paths(obs.float(), act.float(), pid).double() - out64).abs() / scale).max()
+
+    cast_error = error(draw(torch.float64).to(torch.float32))
+    assert error(draw(torch.float32)) < min(1e-4, 3 * cast_error)
+
+
 def test_state_dict_round_trip(exact_gp, test_inputs):
     obs, act = test_inputs
     pid = torch.arange(6) % 4

@@ -229,7 +229,8 @@ class GPDynamics(nn.Module):
             num_features: random Fourier features per output and path.
             shared_basis: one frequency basis for all paths (faster, but the random-feature
                 error becomes a bias shared by all paths); default: one basis per path.
-            dtype: dtype of the returned paths (default: the model's).
+            dtype: dtype of the returned paths (default: the model's); the random features
+                at the data are evaluated in it, the solve stays in the model's dtype.
             generator: optional random generator, for reproducible draws.
 
         Returns:
@@ -251,9 +252,10 @@ class GPDynamics(nn.Module):
             num_features=num_features,
             shared_basis=shared_basis,
             action_dim=self.action_dim,
+            dtype=dtype,
             generator=generator,
         )
-        return paths if dtype is None else paths.to(dtype)
+        return paths
 
     def scaled_inputs(self, z: Tensor) -> Tensor:
         """Standardised inputs divided by each output's length-scales.

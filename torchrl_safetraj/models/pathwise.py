@@ -40,7 +40,7 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-_CHUNK_ELEMENTS = 1 << 22
+_CHUNK_ELEMENTS = 1 << 18  # 1 MiB of float32 features per chunk: cache-sized
 _LOG2E = math.log2(math.e)  # exp(x) = exp2(x log2 e); torch's exp2 is the faster kernel
 
 
@@ -250,9 +250,16 @@ def draw_paths(
     num_features: int,
     shared_basis: bool,
     action_dim: int,
+    dtype: torch.dtype | None = None,
     generator: torch.Generator | None = None,
 ) -> GPSamplePaths:
-    """Draws ``num_paths`` posterior function samples (Eq. 7) in the posterior's dtype.
+    """Draws ``num_paths`` posterior function samples (Eq. 7).
+
+    The random numbers are drawn and the update weights solved in the posterior's dtype; the
+    prior at the support points (``P S F`` cosines per output, most of a draw's cost) is
+    evaluated in the paths' ``dtype``. For the exact GP its rounding error ``delta`` reaches a
+    path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm below 1, so float32
+    draws stay at float32 accuracy (tested against float64 draws of the same random numbers).
 
     Args:
         posterior: an :class:`~.posterior.ExactPosterior` or :class:`~.posterior.SparsePosterior`.
@@ -265,6 +272,7 @@ def draw_paths(
         num_features: random Fourier features per output and path, ``F``.
         shared_basis: one frequency basis for all paths instead of one per path.
         action_dim: ``U``.
+        dtype: dtype of the returned paths (default: the posterior's).
         generator: optional random generator.
 
     Returns:
@@ -283,7 +291,9 @@ def draw_paths(
     weights = torch.randn(num_paths, num_out, num_features, generator=generator, **factory)
     amplitude = (2.0 * posterior.outputscale / num_features).sqrt()  # (D,)
 
-    prior_at_support = _prior_at(support, omega, phase, weights, amplitude)  # (D, S, P)
+    dtype = support.dtype if dtype is None else dtype
+    features = (t.to(dtype) for t in (support, omega, phase, weights, amplitude))
+    prior_at_support = _prior_at(*features).to(support.dtype)  # (D, S, P)
     noise = torch.randn(num_out, num_support, num_paths, generator=generator, **factory)
     v = posterior.update_weights(prior_at_support, noise)  # (D, S, P)
 
@@ -301,19 +311,24 @@ def draw_paths(
         prior_weights=(weights * (target_std * amplitude)[:, None]).flatten(1),
         target_mean=target_mean,
         action_dim=action_dim,
-    )
+    ).to(dtype)
 
 
 def _prior_at(support: Tensor, omega: Tensor, phase: Tensor, weights: Tensor, amplitude: Tensor):
-    """Prior paths at the support points, ``(D, S, P)``, without ``P x S x F`` in memory."""
+    """Prior paths at the support points, ``(D, S, P)``, without ``P x S x F`` in memory.
+
+    The phases ride in the GEMM as a last row of ``[omega^T; b]`` against ``[X, 1]``.
+    """
+    support_one = nn.functional.pad(support, (0, 1), value=1.0)  # (D, S, E + 1)
+    basis = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)  # (., D, E + 1, F)
     if omega.shape[0] == 1:  # one basis: a single GEMM per output
-        features = torch.cos(support @ omega[0].transpose(-1, -2) + phase[0].unsqueeze(-2))
-        return amplitude[:, None, None] * (features @ weights.permute(1, 2, 0))
+        features = torch.bmm(support_one, basis[0]).cos_()
+        return amplitude[:, None, None] * torch.bmm(features, weights.permute(1, 2, 0))
     num_paths, num_out, num_features, _ = omega.shape
     chunk = max(1, _CHUNK_ELEMENTS // (num_out * support.shape[1] * num_features))
     parts = []
     for start in range(0, num_paths, chunk):
         sl = slice(start, start + chunk)
-        arg = torch.einsum("dse,pdfe->pdsf", support, omega[sl]) + phase[sl].unsqueeze(-2)
-        parts.append(torch.einsum("pdsf,pdf->dsp", torch.cos(arg), weights[sl]))
-    return amplitude[:, None, None] * torch.cat(parts, dim=-1)
+        features = torch.matmul(support_one, basis[sl]).cos_()  # (p, D, S, F)
+        parts.append(torch.matmul(features, weights[sl].unsqueeze(-1)).squeeze(-1))  # (p, D, S)
+    return amplitude[:, None, None] * torch.cat(parts).permute(1, 2, 0)
