@@ -17,7 +17,7 @@ F64 = torch.float64
 
 @torch.no_grad()
 def reference(policy: RBFPolicy, obs: torch.Tensor) -> torch.Tensor:
-    """Eq. 9 written out with loops: one RBF network per action dimension, then g."""
+    """Eq. 9 written out with loops (``omega_i = weights_i / sqrt(N_c)``), then g."""
     phi = obs if policy.features is None else policy.features(obs)
     out = torch.empty(obs.shape[0], policy.action_dim, dtype=obs.dtype)
     for b in range(obs.shape[0]):
@@ -25,7 +25,8 @@ def reference(policy: RBFPolicy, obs: torch.Tensor) -> torch.Tensor:
             z = 0.0
             for i in range(policy.num_centers):
                 d = (phi[b] - policy.centers[u, i]) / policy.lengthscale[u]
-                z = z + policy.weights[u, i] * torch.exp(-0.5 * (d * d).sum())
+                omega = policy.weights[u, i] / math.sqrt(policy.num_centers)
+                z = z + omega * torch.exp(-0.5 * (d * d).sum())
             sat = (9 * math.sin(z) + math.sin(3 * z)) / 8
             out[b, u] = policy.action_loc[u] + policy.action_scale[u] * sat
     return out
@@ -152,6 +153,20 @@ def test_errors():
 def test_init_weight_std_is_checked(bad):
     with pytest.raises(ValueError, match="init_weight_std must be a finite number >= 0"):
         RBFPolicy(3, 1, num_centers=4, low=-1.0, high=1.0, init_weight_std=bad)
+
+
+def test_initial_action_spread_does_not_grow_with_the_number_of_centres():
+    """Fan-in scaling: where every kernel is 1 the sum is ``N(0, init_weight_std^2)``."""
+    torch.manual_seed(0)
+    expected = saturate(0.3 * torch.randn(200_000, dtype=F64)).std().item()
+    for num_centers in (5, 50, 500):
+        actions = []
+        for _ in range(400):  # 400 random initial policies: the std is known to about 4%
+            policy = RBFPolicy(2, 1, num_centers=num_centers, low=-1.0, high=1.0).double()
+            with torch.no_grad():
+                policy.centers.zero_()
+            actions.append(policy(torch.zeros(1, 2, dtype=F64)).item())
+        assert torch.tensor(actions).std().item() == pytest.approx(expected, rel=0.15)
 
 
 def test_init_weight_std_scales_the_initial_weights():

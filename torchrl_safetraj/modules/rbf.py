@@ -6,7 +6,7 @@ symbol (paper)         here
 :math:`\\phi(x)`        ``features(observation)``, shape ``(*batch, F)``
 :math:`c_i`            :attr:`RBFPolicy.centers`, shape ``(U, N_c, F)``
 :math:`\\Lambda`        ``diag(lengthscale**2)``, :attr:`RBFPolicy.lengthscale` ``(U, F)``
-:math:`\\omega_i`       :attr:`RBFPolicy.weights`, shape ``(U, N_c)``
+:math:`\\omega_i`       ``weights / sqrt(N_c)``; :attr:`RBFPolicy.weights` ``(U, N_c)``
 :math:`k(x, c_i)`      ``exp(-1/2 (phi - c_i)^T Lambda^-1 (phi - c_i))`` (Eq. 3, unit
                        signal variance: the weights carry the scale)
 :math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation)
@@ -20,6 +20,14 @@ Deisenroth et al., TPAMI 2015): ``sat(z) = (9 sin z + sin 3z) / 8`` is smooth, o
 reaches exactly ``+-1`` at ``z = +-pi/2`` with zero slope there, and so maps any real
 ``z`` into ``[-1, 1]``; ``g(z) = loc + scale * sat(z)`` with ``loc = (low + high) / 2`` and
 ``scale = (high - low) / 2`` maps it into ``[low, high]``.
+
+**Fan-in scaling.** The sum is taken over ``weights / sqrt(N_c)``, the same function class as
+Eq. 9, with two consequences that do not depend on ``N_c``. First, random initial weights of
+std ``s`` give a sum of std about ``s`` near the centres; with plain weights, 50 centres near
+``x_0`` add up to a near-constant force of about 6 N at ``s = 0.1`` (docs/train.md). Second,
+an Adam step moves every weight by about the learning rate, and with plain weights that moves
+the sum by up to ``N_c`` times the learning rate, because all the centres near ``x_0`` respond
+together. With the scaling it moves by at most ``sqrt(N_c)`` times the learning rate.
 """
 
 from __future__ import annotations
@@ -47,7 +55,7 @@ def _inverse_softplus(x: float) -> float:
 
 
 class RBFPolicy(nn.Module):
-    """RBF network policy ``u = g(sum_i w_i k(phi(x), c_i))``, one network per action dim.
+    """RBF network policy ``u = g(sum_i w_i k(phi(x), c_i) / sqrt(N_c))``, one per action dim.
 
     Args:
         obs_dim: state dimension ``D``.
@@ -57,11 +65,9 @@ class RBFPolicy(nn.Module):
         high: upper action bound, a float or a tensor of shape ``(U,)``; ``high > low``.
         features: optional map ``(*batch, D) -> (*batch, F)`` applied to the state before
             the kernel (e.g. ``task.features``: sin/cos of angles). ``None`` uses the raw state.
-        init_weight_std: standard deviation of the initial weights (PILCO's 0.1 by default).
-            ``0`` starts from the policy that outputs the middle of the action range; with
-            all centres near ``x_0`` random weights add up to a near-constant action (about
-            6 N on the cart-pole for 50 centres), which rejection sampling can find unsafe
-            from every start (docs/train.md).
+        init_weight_std: standard deviation of the initial weights, and so (see the fan-in
+            scaling above) about that of the initial sum near the centres. ``0`` starts
+            from the policy that outputs the middle of the action range.
 
     Centres start at standard-normal draws in feature space and length-scales at 1; use
     :meth:`for_task` to initialise the centres from a task's initial-state distribution.
@@ -86,7 +92,7 @@ class RBFPolicy(nn.Module):
         low: float | Tensor,
         high: float | Tensor,
         features: Callable[[Tensor], Tensor] | None = None,
-        init_weight_std: float = 0.1,
+        init_weight_std: float = 0.3,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -120,9 +126,12 @@ class RBFPolicy(nn.Module):
             torch.full((action_dim, feature_dim), _inverse_softplus(_INIT_LENGTHSCALE))
         )
         self.weights = nn.Parameter(init_weight_std * torch.randn(action_dim, num_centers))
+        # a buffer, so a checkpoint of the unscaled policy fails to load instead of acting
+        # sqrt(N_c) times weaker
+        self.register_buffer("fan_in_scale", torch.tensor(num_centers**-0.5))
 
     @classmethod
-    def for_task(cls, task: Task, *, num_centers: int, init_weight_std: float = 0.1) -> RBFPolicy:
+    def for_task(cls, task: Task, *, num_centers: int, init_weight_std: float = 0.3) -> RBFPolicy:
         """Builds the policy for ``task``: its features, action bounds and initial states.
 
         As in PILCO, the centres of every action network are independent draws from the
@@ -172,7 +181,7 @@ class RBFPolicy(nn.Module):
         # (*batch, 1, 1, F) - (U, N_c, F) -> (*batch, U, N_c, F)
         scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
         kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))
-        z = (kernel * self.weights).sum(-1)
+        z = (kernel * self.weights).sum(-1) * self.fan_in_scale
         return self.action_loc + self.action_scale * saturate(z)
 
 

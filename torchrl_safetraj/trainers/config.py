@@ -74,7 +74,7 @@ class TrainConfig:
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
-    init_weight_std: float = 0.1  #: std of the initial RBF weights (PILCO; 0: zero action).
+    init_weight_std: float = 0.3  #: std of the initial RBF weights (fan-in scaled); 0: zero action.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
