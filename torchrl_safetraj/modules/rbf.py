@@ -43,6 +43,8 @@ from torchrl_safetraj.tasks.base import Task
 
 #: initial length-scale, as in the PILCO toolbox's cart-pole settings.
 _INIT_LENGTHSCALE = 1.0
+#: initial weight std: with the fan-in scaling, about that of the initial sum (docs/train.md).
+_INIT_WEIGHT_STD = 0.3
 
 
 def saturate(z: Tensor) -> Tensor:
@@ -92,7 +94,7 @@ class RBFPolicy(nn.Module):
         low: float | Tensor,
         high: float | Tensor,
         features: Callable[[Tensor], Tensor] | None = None,
-        init_weight_std: float = 0.3,
+        init_weight_std: float = _INIT_WEIGHT_STD,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -131,7 +133,9 @@ class RBFPolicy(nn.Module):
         self.register_buffer("fan_in_scale", torch.tensor(num_centers**-0.5))
 
     @classmethod
-    def for_task(cls, task: Task, *, num_centers: int, init_weight_std: float = 0.3) -> RBFPolicy:
+    def for_task(
+        cls, task: Task, *, num_centers: int, init_weight_std: float = _INIT_WEIGHT_STD
+    ) -> RBFPolicy:
         """Builds the policy for ``task``: its features, action bounds and initial states.
 
         As in PILCO, the centres of every action network are independent draws from the
