@@ -152,15 +152,43 @@ def test_none_mode_drops_the_penalty_and_restores_the_env(make_linear_gp, box_ta
 
 
 def test_penalty_mode_turns_the_penalty_on_for_its_rollout_only(make_linear_gp, box_task):
-    gp = make_linear_gp([drift(0.0, 0.15)], dynamics=False)
-    env = make_env(gp, box_task, flag=False, include_penalty=False)
+    gp = make_linear_gp([drift(0.0, 0.1)], dynamics=False)  # x = 0.1 t: out at t = 5
+    env = make_env(gp, box_task, include_penalty=False)
     x0 = torch.zeros(2, 2, dtype=F64)
     out = PILCOLoss(make_actor(), env, horizon=T, mode="penalty")(start(x0))
-    states = torch.zeros(2, T, 2, dtype=F64)
-    states[1, :, 0] = 0.15 * torch.arange(1, T + 1)
-    reference = box_task.total_reward(states).sum((-2, -1)).mean()
+    states = torch.zeros(2, 5, 2, dtype=F64)
+    states[1, :, 0] = 0.1 * torch.arange(1, 6)
+    on_path_0 = T * box_task.total_reward(states[0, :1]).sum()
+    reference = (on_path_0 + box_task.total_reward(states[1]).sum()) / 2
     torch.testing.assert_close(out["expected_return"], reference)
     assert env.include_penalty is False
+
+
+def test_penalty_mode_ends_each_trajectory_at_its_first_violation(
+    make_linear_gp, box_task, monkeypatch
+):
+    # x = 0.15 t leaves the box at t = 4, x = -0.2 t at t = 3; path 0 stays at x = 0
+    gp = make_linear_gp([drift(0.0, 0.15, -0.2)], dynamics=False)
+    loss = PILCOLoss(make_actor(), make_env(gp, box_task), horizon=T, mode="penalty")
+    seen = spy_rollouts(loss, monkeypatch)
+    out = loss(start(torch.zeros(3, 2, dtype=F64)))
+    t = torch.arange(1, T + 1, dtype=F64)
+    returns = []
+    for rate, first_violation in ((0.0, T), (0.15, 4), (-0.2, 3)):
+        states = torch.zeros(T, 2, dtype=F64)
+        states[:, 0] = rate * t
+        returns.append(box_task.total_reward(states[:first_violation]).sum())  # t <= t_v
+    torch.testing.assert_close(out["expected_return"], torch.stack(returns).mean())
+    full = seen[0]["next", "reward"].sum((-2, -1))  # what the rollout itself carries on to
+    assert (full[1:] - torch.stack(returns[1:])).abs().min() > 1e-3  # the end matters
+    assert float(out["num_kept"]) == 3.0
+
+
+def test_penalty_mode_without_safety_transform_raises(make_linear_gp, box_task):
+    gp = make_linear_gp([drift(0.0, 0.0)])
+    loss = PILCOLoss(make_actor(), make_env(gp, box_task, flag=False), horizon=3, mode="penalty")
+    with pytest.raises(ValueError, match=r"mode='penalty' needs \('next', 'violated'\)"):
+        loss()
 
 
 @pytest.mark.parametrize("resample_on_reset", [True, False])

@@ -9,6 +9,9 @@ Eq. 8                  ``J = 1/|K| sum_{i in K} sum_{t=1}^{T} R(x_{i,t})`` over 
                        not depend on the policy and is left out)
 :math:`R = r + c`      the model env's reward with its penalty on (modes ``"penalty"``,
                        ``"rejection"``); ``r`` alone in mode ``"none"``
+termination (IV-B)     mode ``"penalty"``: a trajectory's return stops at its first
+                       violating state (that state's ``R`` counts), as the real episode
+                       ends there
 rejection (IV-D)       ``K`` = trajectories that never violated (``"violated"`` at
                        ``T``); all rejected: redraw paths and start states, at most
                        ``max_resample_attempts`` times, then skip the update
@@ -62,12 +65,14 @@ class PILCOLoss(LossModule):
             observation (e.g. ``TensorDictModule(RBFPolicy(...), ["observation"], ["action"])``).
         model_env: a :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`, usually in a
             ``TransformedEnv`` with :class:`~torchrl_safetraj.transforms.SafetyRejection`
-            (required in mode ``"rejection"``, which reads its ``"violated"`` flag).
+            (required in modes ``"rejection"`` and ``"penalty"``, which read its ``"violated"``
+            flag).
 
     Keyword Args:
         horizon: rollout length ``T``.
         mode: ``"rejection"`` (penalty + rejection, default), ``"penalty"`` (penalty, all
-            trajectories) or ``"none"`` (plain reward, all trajectories: the baseline).
+            trajectories, each ended at its first violation) or ``"none"`` (plain reward, all
+            trajectories in full: the baseline that ignores the constraint).
         max_resample_attempts: redraws after a rollout in which every trajectory was
             rejected (the paper uses 10).
 
@@ -75,6 +80,13 @@ class PILCOLoss(LossModule):
     default for anyone else who rolls it out; the loss never changes it permanently.
     ``forward`` runs its rollouts inside ``env.penalty(mode != "none")``, which sets the
     flag and restores the previous value on exit (even on error).
+
+    **Why penalty mode ends trajectories.** Past a bound the penalty bump is behind the
+    trajectory, so a rollout that runs on would keep collecting reward outside the constraint
+    and the gradient there points outwards: on the true cart-pole dynamics, 2000 Adam steps
+    of the full-length penalty objective left all 20 evaluation starts out of bounds, and
+    1000 steps of the ended one reached a task return of 13 with 1 of 20 (docs/train.md). The real episode ends at the first
+    violation (Sec. IV-B), so the ended return is also the one the real system pays.
 
     The env is not registered as a submodule, so ``loss.parameters()`` are the actor's
     only (the GP's hyper-parameters are not trained on the return).
@@ -210,18 +222,32 @@ class PILCOLoss(LossModule):
             break_when_any_done=False,
         )
 
+    def _violated(self, rollout: TensorDictBase) -> torch.Tensor:
+        """The sticky flag ``(P, T, 1)``: violated at or before each step."""
+        violated = rollout.get(("next", self.tensor_keys.violated), None)
+        if violated is None:
+            raise ValueError(
+                f"PILCOLoss: mode={self.mode!r} needs ('next', {self.tensor_keys.violated!r}) in "
+                "the rollout; wrap the model env as TransformedEnv(env, "
+                "SafetyRejection(task.violation)) or set_keys(violated=...)."
+            )
+        return violated
+
     def _kept(self, rollout: TensorDictBase) -> torch.Tensor:
         """Bool ``(P,)``: the trajectories the estimate averages."""
         if self.mode != "rejection":
             return torch.ones(rollout.shape[0], dtype=torch.bool, device=rollout.device)
-        violated = rollout.get(("next", self.tensor_keys.violated), None)
-        if violated is None:
-            raise ValueError(
-                f"PILCOLoss: mode='rejection' needs ('next', {self.tensor_keys.violated!r}) in "
-                "the rollout; wrap the model env as TransformedEnv(env, "
-                "SafetyRejection(task.violation)) or set_keys(violated=...)."
-            )
-        return ~violated[:, -1, 0]
+        return ~self._violated(rollout)[:, -1, 0]
+
+    def _returns(self, rollout: TensorDictBase) -> torch.Tensor:
+        """``(P,)``: each trajectory's summed reward, ended at its first violation in mode
+        ``"penalty"`` (a kept trajectory of mode ``"rejection"`` never violates)."""
+        rewards = rollout.get(("next", self.tensor_keys.reward))
+        if self.mode == "penalty":
+            violated = self._violated(rollout)
+            before = torch.cat([torch.zeros_like(violated[:, :1]), violated[:, :-1]], dim=1)
+            rewards = torch.where(before, 0.0, rewards)
+        return rewards.sum(dim=(-2, -1))
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         start = self._start(tensordict)
@@ -239,7 +265,7 @@ class PILCOLoss(LossModule):
                     base.resample()
                 rollout = self._rollout(self._start(None))
                 kept = self._kept(rollout)
-        returns = rollout.get(("next", self.tensor_keys.reward)).sum(dim=(-2, -1))
+        returns = self._returns(rollout)
         dtype = returns.dtype
         num_kept = kept.sum()
         skipped = self.mode == "rejection" and not bool(kept.any())
