@@ -112,20 +112,32 @@ def test_lengthscale_is_positive():
     assert (policy.lengthscale > 0).all()
 
 
-def test_for_task_uses_features_bounds_and_initial_states():
+def test_for_task_uses_features_bounds_and_the_operating_region():
     task = get_task("cartpole")
     torch.manual_seed(1)
-    policy = RBFPolicy.for_task(task, num_centers=50)
-    assert policy.centers.shape == (1, 50, 5)  # [x, sin, cos, xdot, thetadot]
+    policy = RBFPolicy.for_task(task, num_centers=4000, init_lengthscale=0.5)
+    assert policy.centers.shape == (1, 4000, 5)  # [x, sin, cos, xdot, thetadot]
     torch.testing.assert_close(policy.action_loc, torch.zeros(1))
     torch.testing.assert_close(policy.action_scale, torch.full((1,), 10.0))
+    torch.testing.assert_close(policy.lengthscale, torch.full((1, 5), 0.5))
     c = policy.centers.detach()[0]
-    torch.testing.assert_close(c[:, 1] ** 2 + c[:, 2] ** 2, torch.ones(50))  # features' image
-    # x0 ~ N(0, 0.1^2 I): theta near 0 (cos near 1), all coordinates within 5 sigma
-    assert (c[:, 2] > math.cos(0.5)).all() and (c[:, [0, 3, 4]].abs() < 0.5).all()
-    assert c[:, 0].std() > 0.03  # drawn, not all at the mean
-    action = policy(torch.zeros(2, 4))
-    assert action.shape == (2, 1)
+    torch.testing.assert_close(c[:, 1] ** 2 + c[:, 2] ** 2, torch.ones(4000))  # features' image
+    # N(0, diag(0.2, pi, 1, 3)^2): the std of 4000 draws is known to about 1.1%
+    spread = c[:, [0, 3, 4]].std(0)
+    torch.testing.assert_close(spread, torch.tensor([0.2, 1.0, 3.0]), rtol=0.05, atol=0.0)
+    # theta ~ N(0, pi^2) wraps nearly uniformly: E cos = exp(-pi^2 / 2) = 0.007, E cos^2 = 1/2
+    assert c[:, 2].mean().abs() < 0.05 and (c[:, 2] ** 2).mean() == pytest.approx(0.5, abs=0.03)
+    assert policy(torch.zeros(2, 4)).shape == (2, 1)
+
+
+def test_for_task_draws_from_p_x0_by_default():
+    """A task without ``operating_std`` uses ``init_std``: PILCO's centres from ``p(x0)``."""
+    task = get_task("panda")
+    torch.testing.assert_close(task.operating_std, task.init_std)
+    torch.manual_seed(0)
+    c = RBFPolicy.for_task(task, num_centers=2000).centers.detach()  # (7, 2000, 14)
+    torch.testing.assert_close(c.mean(1), task.init_mean.expand(7, 14), atol=5e-3, rtol=0.0)
+    torch.testing.assert_close(c.std(1), task.init_std.expand(7, 14), rtol=0.08, atol=0.0)
 
 
 def test_in_a_tensordict_module_and_state_dict():
@@ -153,6 +165,12 @@ def test_errors():
 def test_init_weight_std_is_checked(bad):
     with pytest.raises(ValueError, match="init_weight_std must be a finite number >= 0"):
         RBFPolicy(3, 1, num_centers=4, low=-1.0, high=1.0, init_weight_std=bad)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.inf, "1"])
+def test_init_lengthscale_is_checked(bad):
+    with pytest.raises(ValueError, match="init_lengthscale must be a finite number > 0"):
+        RBFPolicy(3, 1, num_centers=4, low=-1.0, high=1.0, init_lengthscale=bad)
 
 
 def test_initial_action_spread_does_not_grow_with_the_number_of_centres():

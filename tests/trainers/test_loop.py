@@ -87,7 +87,8 @@ def test_run_folder_contents(finished):
     assert {"config.yaml", "run.json", "metrics.csv", "checkpoint", "plots.png"} <= names
     assert {"eval_latest.gif", "logs"} <= names
     frames = imageio.mimread(run.video_path)
-    assert 2 <= len(frames) <= config.horizon + 1 and frames[0].shape[:2] == (300, 400)
+    # a real episode: the task's horizon (not the imagined one), or less after a violation
+    assert 2 <= len(frames) <= session.exp.task.horizon + 1 and frames[0].shape[:2] == (300, 400)
     assert run.read_config() == config
 
 

@@ -41,7 +41,7 @@ from torch.nn.functional import softplus
 
 from torchrl_safetraj.tasks.base import Task
 
-#: initial length-scale, as in the PILCO toolbox's cart-pole settings.
+#: default initial length-scale, as in the PILCO toolbox's cart-pole settings.
 _INIT_LENGTHSCALE = 1.0
 #: initial weight std: with the fan-in scaling, about that of the initial sum (docs/train.md).
 _INIT_WEIGHT_STD = 0.3
@@ -70,9 +70,10 @@ class RBFPolicy(nn.Module):
         init_weight_std: standard deviation of the initial weights, and so (see the fan-in
             scaling above) about that of the initial sum near the centres. ``0`` starts
             from the policy that outputs the middle of the action range.
+        init_lengthscale: initial length-scale of every feature, ``> 0``.
 
-    Centres start at standard-normal draws in feature space and length-scales at 1; use
-    :meth:`for_task` to initialise the centres from a task's initial-state distribution.
+    Centres start at standard-normal draws in feature space; use :meth:`for_task` to spread
+    them over a task's operating region.
 
     Inputs: ``observation`` of shape ``(*batch, D)``. Returns the action, ``(*batch, U)``,
     in ``[low, high]``.
@@ -95,6 +96,7 @@ class RBFPolicy(nn.Module):
         high: float | Tensor,
         features: Callable[[Tensor], Tensor] | None = None,
         init_weight_std: float = _INIT_WEIGHT_STD,
+        init_lengthscale: float = _INIT_LENGTHSCALE,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -107,6 +109,11 @@ class RBFPolicy(nn.Module):
         if not (isinstance(init_weight_std, (int, float)) and 0 <= init_weight_std < math.inf):
             raise ValueError(
                 f"RBFPolicy: init_weight_std must be a finite number >= 0, got {init_weight_std!r}."
+            )
+        if not (isinstance(init_lengthscale, (int, float)) and 0 < init_lengthscale < math.inf):
+            raise ValueError(
+                "RBFPolicy: init_lengthscale must be a finite number > 0, got "
+                f"{init_lengthscale!r}."
             )
         low_t = torch.as_tensor(low, dtype=torch.get_default_dtype()).expand(action_dim)
         high_t = torch.as_tensor(high, dtype=torch.get_default_dtype()).expand(action_dim)
@@ -125,7 +132,7 @@ class RBFPolicy(nn.Module):
         self.register_buffer("action_scale", (high_t - low_t) / 2)
         self.centers = nn.Parameter(torch.randn(action_dim, num_centers, feature_dim))
         self.raw_lengthscale = nn.Parameter(
-            torch.full((action_dim, feature_dim), _inverse_softplus(_INIT_LENGTHSCALE))
+            torch.full((action_dim, feature_dim), _inverse_softplus(init_lengthscale))
         )
         self.weights = nn.Parameter(init_weight_std * torch.randn(action_dim, num_centers))
         # a buffer, so a checkpoint of the unscaled policy fails to load instead of acting
@@ -134,18 +141,30 @@ class RBFPolicy(nn.Module):
 
     @classmethod
     def for_task(
-        cls, task: Task, *, num_centers: int, init_weight_std: float = _INIT_WEIGHT_STD
+        cls,
+        task: Task,
+        *,
+        num_centers: int,
+        init_weight_std: float = _INIT_WEIGHT_STD,
+        init_lengthscale: float = _INIT_LENGTHSCALE,
     ) -> RBFPolicy:
-        """Builds the policy for ``task``: its features, action bounds and initial states.
+        """Builds the policy for ``task``: its features, action bounds and operating region.
 
-        As in PILCO, the centres of every action network are independent draws from the
-        initial-state distribution ``p(x_0)``, mapped through ``task.features``.
+        The centres of every action network are independent draws from
+        ``N(task.init_mean, task.operating_std^2)`` in state space, mapped through
+        ``task.features``. With ``operating_std = init_std`` (a task's default) that is
+        PILCO's ``p(x_0)``. For the cart-pole that packs every centre within about 0.1 of
+        the hanging state, where a length-scale of 1 leaves the network nearly constant over
+        a whole swing: on the true dynamics, 1600 Adam steps under rejection from there ended
+        with every evaluation start out of bounds, while centres spread over a swing-up's
+        states reached a task return of 19 with none (docs/train.md).
 
         Args:
-            task: the task (its ``features``, ``action_low`` / ``action_high`` and
-                ``initial_distribution`` are used).
+            task: the task (its ``features``, ``action_low`` / ``action_high``, ``init_mean``
+                and ``operating_std`` are used).
             num_centers: number of RBF centres per action dimension.
             init_weight_std: standard deviation of the initial weights (see the class).
+            init_lengthscale: initial length-scale of every feature.
 
         Examples:
             >>> from torchrl_safetraj.tasks import get_task
@@ -164,10 +183,11 @@ class RBFPolicy(nn.Module):
             high=task.action_high,
             features=task.features,
             init_weight_std=init_weight_std,
+            init_lengthscale=init_lengthscale,
         )
-        x0 = task.initial_distribution().sample((task.action_dim, num_centers))
+        noise = torch.randn(task.action_dim, num_centers, task.obs_dim)
         with torch.no_grad():
-            policy.centers.copy_(task.features(x0))
+            policy.centers.copy_(task.features(task.init_mean + task.operating_std * noise))
         return policy
 
     @property

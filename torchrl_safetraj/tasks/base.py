@@ -52,6 +52,13 @@ class Task:
         features_fn: optional ``(*batch, D) -> (*batch, F)`` policy input features
             (e.g. sin/cos of angles); ``None`` means the raw state.
         feature_dim: ``F``, the width of ``features_fn``'s output (``D`` when it is ``None``).
+        operating_std: spread of the states a policy must act in, around ``init_mean``, shape
+            ``(D,)``: the RBF policy's centres start as ``N(init_mean, operating_std^2)`` draws
+            (:meth:`~torchrl_safetraj.modules.RBFPolicy.for_task`). ``None`` uses ``init_std``
+            (PILCO's choice, centres from ``p(x_0)``).
+
+    Raises:
+        ValueError: if ``operating_std`` is not of shape ``(D,)``.
     """
 
     name: str
@@ -71,10 +78,18 @@ class Task:
     success_steps: int = 1
     features_fn: StateFn | None = None
     feature_dim: int | None = None
+    operating_std: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
             object.__setattr__(self, "feature_dim", self.obs_dim)
+        if self.operating_std is None:
+            object.__setattr__(self, "operating_std", self.init_std)
+        if tuple(self.operating_std.shape) != (self.obs_dim,):
+            raise ValueError(
+                f"Task {self.name!r}: operating_std must have shape ({self.obs_dim},) like the "
+                f"state, got {tuple(self.operating_std.shape)}."
+            )
 
     # -- the three state functions -------------------------------------------------
     def reward(self, obs: Tensor) -> Tensor:

@@ -41,6 +41,9 @@ CART_BOUND = 0.5
 PENALTY_VARIANCE = 0.000625
 REWARD_WIDTH = 0.25
 RK4_SUBSTEPS = 40
+#: spread of a swing-up's states ``[x, θ, ẋ, θ̇]`` (the RBF policy's initial centres): inside
+#: the cart bounds, all the way round, and the speeds of a swing.
+OPERATING_STD = (0.2, math.pi, 1.0, 3.0)
 
 Array = Tensor | np.ndarray
 _BROADCAST = {torch: torch.broadcast_tensors, np: np.broadcast_arrays}
@@ -289,6 +292,7 @@ def make_cartpole_task(**params: float) -> Task:
         success_steps=10,
         features_fn=cartpole_features,
         feature_dim=5,
+        operating_std=torch.tensor(OPERATING_STD),
     )
 
 

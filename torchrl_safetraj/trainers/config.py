@@ -27,6 +27,10 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 8,
         "num_paths": 30,
         "num_centers": 50,
+        # spread centres (Task.operating_std) need a shorter length-scale for the sharp
+        # control near upright, and a still start the model does not reject (docs/train.md)
+        "policy_lengthscale": 0.5,
+        "init_weight_std": 0.0,
         "policy_steps": 250,
         "dtype": "float32",
     },
@@ -34,6 +38,8 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 25,
         "num_paths": 20,
         "num_centers": 30,
+        "policy_lengthscale": 1.0,
+        "init_weight_std": 0.3,
         "policy_steps": 100,
         # 50-step panda gradients reach 1e31 (chaotic learned dynamics): finite only in float64,
         # where clip-norm can still use their direction
@@ -74,7 +80,8 @@ class TrainConfig:
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
-    init_weight_std: float = 0.3  #: std of the initial RBF weights (fan-in scaled); 0: zero action.
+    policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.
+    init_weight_std: float | None = None  #: std of the initial RBF weights; 0: zero action.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
@@ -148,6 +155,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
+        if not _is_number(self.policy_lengthscale) or not self.policy_lengthscale > 0:
+            raise ValueError(
+                f"policy_lengthscale must be a positive number, got {self.policy_lengthscale!r}."
+            )
         if not _is_number(self.init_weight_std) or self.init_weight_std < 0:
             raise ValueError(
                 f"init_weight_std must be a number >= 0, got {self.init_weight_std!r}."

@@ -153,7 +153,10 @@ def build(config: TrainConfig) -> Experiment:
 def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictModule]:
     """The RBF policy (in the pipeline dtype) and its TensorDict actor."""
     policy = RBFPolicy.for_task(
-        task, num_centers=config.num_centers, init_weight_std=config.init_weight_std
+        task,
+        num_centers=config.num_centers,
+        init_weight_std=config.init_weight_std,
+        init_lengthscale=config.policy_lengthscale,
     ).to(getattr(torch, config.dtype))
     return policy, TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
 
