@@ -18,7 +18,9 @@ Methods, each a callable ``step(observation, action, path_id) -> delta``:
   benchmarks/_baselines.py); one Gaussian belief, so P plays no part. Its memory grows with
   N^2 per step, so it runs at N = 200 only, timed over 2 steps and scaled to 50.
 
-Ratios are ``method time / pathwise f32 time`` at the same (N, P). Memory is the peak growth of
+Times are the best of 5 means over 3 calls after a warm-up call (the best of 3 single calls
+for botorch and exact sequential, which take seconds). Ratios are ``method time / pathwise f32
+time`` at the same (N, P). Memory is the peak growth of
 the process's resident set during the rollout (sampled every millisecond), and the bytes that
 autograd saves for the backward pass.
 
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import gc
+import math
 import time
 from collections.abc import Callable
 from functools import partial
@@ -47,6 +50,8 @@ D, U, T = 4, 1, 50
 NUM_DATA = (200, 1000)
 NUM_PATHS = (10, 100, 500)
 REPEATS = 3
+ROUNDS = 5  # timings are the best of ROUNDS means over REPEATS calls...
+SLOW_ROUNDS = 3  # ...or the best of SLOW_ROUNDS single calls for botorch and exact sequential
 NUM_FEATURES = 256  # random features per output (and per path for ours), for every sampler
 MM_NUM_DATA = (200,)  # TorchRL's moment matching needs O(N^2) memory per step: 6 GB at N=200
 MM_STEPS = 2
@@ -111,18 +116,26 @@ def rollout_return(step, policy, num_paths: int, dtype: torch.dtype) -> torch.Te
     return total
 
 
-def _timed(fn, repeats: int = REPEATS) -> float:
+def _timed(fn, repeats: int = REPEATS, rounds: int = ROUNDS) -> float:
+    """Seconds per call: the best of ``rounds`` means over ``repeats`` calls, after a warm-up.
+
+    The minimum is the figure least disturbed by the rest of the machine (``timeit``'s
+    advice); on these 2 shared cores single means of the same rollout vary by up to 1.5x.
+    """
     fn()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats
+    best = math.inf
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        best = min(best, (time.perf_counter() - start) / repeats)
+    return best
 
 
-def measure(make_step, dtype, num_paths, repeats=REPEATS) -> dict[str, float]:
+def measure(make_step, dtype, num_paths, repeats=REPEATS, rounds=ROUNDS) -> dict[str, float]:
     """Draw, forward and forward+backward time (s) and memory of one method."""
     policy = make_policy(dtype)
-    draw = _timed(make_step, repeats)
+    draw = _timed(make_step, repeats, rounds)
     step = make_step()
 
     def forward():
@@ -137,8 +150,8 @@ def measure(make_step, dtype, num_paths, repeats=REPEATS) -> dict[str, float]:
         policy.zero_grad()
         rollout_return(step, policy, num_paths, dtype).backward()
 
-    fwd = _timed(forward, repeats)
-    fwd_bwd = _timed(forward_backward, repeats)
+    fwd = _timed(forward, repeats, rounds)
+    fwd_bwd = _timed(forward_backward, repeats, rounds)
     with _PeakRSS() as rss:
         if hasattr(step, "reset"):
             step.reset()
@@ -192,8 +205,8 @@ def main() -> None:
         for p in args.num_paths:
             base = base_fwd = None
             for name, (make_step, dtype) in methods(gp, p, args.quick).items():
-                repeats = 1 if name in ("exact sequential", "botorch") else REPEATS
-                r = measure(make_step, dtype, p, repeats)
+                slow = name in ("exact sequential", "botorch")  # seconds per call
+                r = measure(make_step, dtype, p, *((1, SLOW_ROUNDS) if slow else ()))
                 base, base_fwd = base or r["fwd_bwd"], base_fwd or r["fwd"]
                 reference.setdefault(p, (base_fwd, base))
                 print(
