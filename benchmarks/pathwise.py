@@ -20,11 +20,10 @@ Methods, each a callable ``step(observation, action, path_id) -> delta``:
 
 Times are the best of 5 means over 3 calls after a warm-up call (the best of 3 single calls
 for botorch and exact sequential, which take seconds). Ratios are ``method time / pathwise f32
-time`` at the same (N, P). Memory is the peak growth of
-the process's resident set during the rollout (sampled every millisecond), and the bytes that
-autograd saves for the backward pass.
+time`` at the same (N, P). Memory is the peak growth of the process's resident set during the
+rollout (sampled every millisecond), and the bytes that autograd saves for the backward pass.
 
-Run: ``python benchmarks/pathwise.py`` (about 10 minutes on 2 cores; ``--quick`` skips the
+Run: ``python benchmarks/pathwise.py`` (about 15 minutes on 2 cores; ``--quick`` skips the
 slowest baselines at P = 500).
 """
 
@@ -206,7 +205,8 @@ def main() -> None:
             base = base_fwd = None
             for name, (make_step, dtype) in methods(gp, p, args.quick).items():
                 slow = name in ("exact sequential", "botorch")  # seconds per call
-                r = measure(make_step, dtype, p, *((1, SLOW_ROUNDS) if slow else ()))
+                repeats, rounds = (1, SLOW_ROUNDS) if slow else (REPEATS, ROUNDS)
+                r = measure(make_step, dtype, p, repeats, rounds)
                 base, base_fwd = base or r["fwd_bwd"], base_fwd or r["fwd"]
                 reference.setdefault(p, (base_fwd, base))
                 print(
