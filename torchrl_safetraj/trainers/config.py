@@ -151,14 +151,10 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
-        for name in ("lr", "clip_norm"):
+        for name in ("lr", "clip_norm", "policy_lengthscale"):
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
-        if not _is_number(self.policy_lengthscale) or not self.policy_lengthscale > 0:
-            raise ValueError(
-                f"policy_lengthscale must be a positive number, got {self.policy_lengthscale!r}."
-            )
         if not _is_number(self.init_weight_std) or self.init_weight_std < 0:
             raise ValueError(
                 f"init_weight_std must be a number >= 0, got {self.init_weight_std!r}."
