@@ -85,7 +85,8 @@ class PILCOLoss(LossModule):
     trajectory, so a rollout that runs on would keep collecting reward outside the constraint
     and the gradient there points outwards: on the true cart-pole dynamics, 2000 Adam steps
     of the full-length penalty objective left all 20 evaluation starts out of bounds, and
-    1000 steps of the ended one reached a task return of 13 with 1 of 20 (docs/train.md).
+    1000 steps of the ended one reached a task return of 13 with 1 of 20
+    (docs/cartpole_study.md).
     The real episode ends at the first violation (Sec. IV-B), so the ended return is also
     the one the real system pays.
 
