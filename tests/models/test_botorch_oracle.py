@@ -300,8 +300,11 @@ def test_moment_matching_rejects_other_data(exact_gp, toy_data):
 
 
 def test_step_time_and_peak_memory_counts_the_kept_graph(moment_matching):
+    # 32 steps keep about 54 MB of graph against 2-5 MB for one step (the resident-size
+    # reading varies by a few MB); without the graph the 32-step peak stays near 3 MB. With
+    # 8 steps the margin was too thin: one CI run read 13.6 MB against 3 x 4.9 MB.
     short = moment_matching.step_time_and_peak_memory(1, backward=True)
-    long = moment_matching.step_time_and_peak_memory(8, backward=True)
+    long = moment_matching.step_time_and_peak_memory(32, backward=True)
     assert short["seconds_per_step"] > 0
     assert long["peak_memory_bytes"] > 3 * short["peak_memory_bytes"] > 0
     assert moment_matching.action_mean.grad is not None
