@@ -73,13 +73,17 @@ def test_train_writes_the_run_folder(tiny_run):
     assert (config.safety, config.policy_steps, config.wandb) == ("rejection", 2, "offline")
 
 
-def test_evaluate_prints_return_success_and_violations(tiny_run, tmp_path):
+def test_evaluate_prints_return_success_and_the_rates(tiny_run, tmp_path):
     video = tmp_path / "eval.gif"
     result = safetraj("evaluate", str(tiny_run.path), "--episodes", "2", "--video", str(video))
     assert result.returncode == 0, result.stderr
     lines = result.stdout.strip().splitlines()
     assert lines[0].startswith("episode 0: return ") and "violation" in lines[0]
-    assert "mean return" in lines[2] and "success" in lines[2] and "violations" in lines[2]
+    assert "success" in lines[0] and "holds at end" in lines[0]
+    summary = lines[2]
+    assert "mean return" in summary and "success rate" in summary
+    assert "holds-at-end rate" in summary and "violation rate" in summary
+    assert summary.endswith("/2 episodes)")
     assert video.stat().st_size > 0
 
 

@@ -124,14 +124,18 @@ def make_parser() -> argparse.ArgumentParser:
         "evaluate",
         help="re-run a run's saved policy on the real env",
         description="Runs the policy of RUN_DIR's last checkpoint on the real env and prints "
-        "return, success and violations of each episode.",
+        "return, success (the target held for the task's success steps anywhere in the "
+        "episode), holds-at-end and violation of each episode, then the rates.",
     )
     evaluate.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder")
     evaluate.add_argument(
         "--episodes", type=int, default=10, help="evaluation episodes (default: 10)"
     )
     evaluate.add_argument(
-        "--seed", type=int, default=12345, help="seed of the initial states (default: 12345)"
+        "--seed",
+        type=int,
+        default=12345,
+        help="episode i starts from seed SEED + i (default: 12345)",
     )
     evaluate.add_argument(
         "--video", type=Path, metavar="FILE", help="write the first episode as a GIF or MP4"
@@ -139,9 +143,10 @@ def make_parser() -> argparse.ArgumentParser:
 
     plot = commands.add_parser(
         "plot",
-        help="draw the paper's two panels for one or more runs",
-        description="Cumulative reward and number of constraint-violating trajectories per "
-        "episode; runs of one experiment are averaged (mean and spread).",
+        help="draw the paper's two panels and the evaluation rates for one or more runs",
+        description="Cumulative reward, number of constraint-violating trajectories, and the "
+        "success and violation rates of each policy's evaluation rollouts per episode; runs "
+        "of one experiment are averaged (mean and spread).",
     )
     plot.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders")
     plot.add_argument(
@@ -258,12 +263,15 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
     for index, result in enumerate(results):
         print(
             f"episode {index}: return {result['return']:.3f}, steps {result['env_steps']}, "
-            f"success {bool(result['success'])}, violation {bool(result['violation'])}"
+            f"success {bool(result['success'])}, holds at end {bool(result['holds_at_end'])}, "
+            f"violation {bool(result['violation'])}"
         )
     summary = summarise(results)
     print(
-        f"{run.path}: mean return {summary['mean_return']:.3f}, success "
-        f"{summary['success_rate']:.0%}, violations {summary['violations']}/{summary['episodes']}"
+        f"{run.path}: mean return {summary['mean_return']:.3f}, success rate "
+        f"{summary['success_rate']:.0%}, holds-at-end rate {summary['holds_at_end_rate']:.0%}, "
+        f"violation rate {summary['violation_rate']:.0%} "
+        f"({summary['violations']}/{summary['episodes']} episodes)"
     )
     if video is not None:
         print(f"video: {video}")

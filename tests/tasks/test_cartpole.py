@@ -108,11 +108,16 @@ class TestDynamics:
 
     def test_torch_and_numpy_agree_and_batch(self):
         states, forces = _random_states(8), np.linspace(-10, 10, 8)[:, None]
-        out_np = cartpole_step(states, forces, CartPoleParams())
-        out_t = cartpole_step(torch.tensor(states), torch.tensor(forces), CartPoleParams())
+        params = CartPoleParams()
+        out_np = cartpole_step(states, forces, params)
+        out_t = cartpole_step(torch.tensor(states), torch.tensor(forces), params)
         np.testing.assert_allclose(out_t.numpy(), out_np, rtol=1e-13, atol=1e-13)
-        single = cartpole_step(states[3], forces[3], CartPoleParams())
-        np.testing.assert_allclose(single, out_np[3], rtol=1e-13, atol=1e-13)
+        for dtype in (np.float64, np.float32):  # one state (the env's path): the same numbers
+            single = cartpole_step(states[3].astype(dtype), forces[3].astype(dtype), params)
+            batch = cartpole_step(states.astype(dtype), forces.astype(dtype), params)
+            assert single.dtype == dtype and np.array_equal(single, batch[3])
+        mixed = cartpole_step(states[3], forces, params)  # one state, a batch of forces
+        np.testing.assert_allclose(mixed[3], out_np[3], rtol=1e-13, atol=1e-13)
 
     def test_step_gradcheck_and_dtype(self):
         state = torch.tensor(_random_states(3), requires_grad=True)
@@ -227,8 +232,12 @@ class TestTask:
         unsafe[5, 0] = 0.5  # touched a bound early on
         short = states.clone()
         short[40, 1] = 0.0  # upright for only the last 9 steps
-        result = self.task.success(torch.stack([states, near_miss, unsafe, short]))
-        assert result.tolist() == [True, False, False, False]
+        dropped = states.clone()
+        dropped[20:30, 1] = math.pi  # upright for 10 steps mid-episode ...
+        dropped[30:, 1] = 0.0  # ... then dropped
+        batch = torch.stack([states, near_miss, unsafe, short, dropped])
+        assert self.task.success(batch).tolist() == [True, False, False, False, True]
+        assert self.task.holds_at_end(batch).tolist() == [True, False, False, False, False]
 
     def test_task_data(self):
         task = self.task

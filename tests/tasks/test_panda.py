@@ -119,7 +119,9 @@ def test_reward_gradient_finite_and_matches_finite_differences():
     assert torch.autograd.gradcheck(task.reward, (batch,), eps=1e-6, atol=1e-6)
 
 
-def test_success_at_target_and_only_then():
+def test_success_is_one_step_within_5cm_and_holds_at_end_the_last():
+    """The issue's panda success: the end-effector within 0.05 m of the target on at least
+    one step, with no violation (``success_steps = 1``)."""
     task = make_panda_task()
     # inverse kinematics by gradient descent on the torch FK
     q = torch.tensor(READY_POSE, dtype=torch.float64).requires_grad_(True)
@@ -136,8 +138,15 @@ def test_success_at_target_and_only_then():
     goal = torch.cat([q.detach(), torch.zeros(7, dtype=torch.float64)])
     assert task.target_distance(goal).item() < 0.01
     start = torch.tensor(READY_POSE + (0.0,) * 7, dtype=torch.float64)
-    trajectories = torch.stack([torch.stack([start, goal]), torch.stack([goal, start])])
-    assert task.success(trajectories).tolist() == [True, False]
+    assert task.target_distance(start).item() > 0.05
+    trajectories = torch.stack(
+        [torch.stack(states) for states in ([start, goal], [goal, start], [start, start])]
+    )
+    assert task.success(trajectories).tolist() == [True, True, False]
+    assert task.holds_at_end(trajectories).tolist() == [True, False, False]
+    low_ceiling = make_panda_task(ceiling=0.4)  # the start (z = 0.49) violates, the goal not
+    assert low_ceiling.violation(trajectories[0]).tolist() == [[True], [False]]
+    assert not low_ceiling.success(trajectories[0]).item()  # reached, but after a violation
 
 
 def test_task_data_and_initial_distribution():

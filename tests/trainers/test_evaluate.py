@@ -1,4 +1,5 @@
-"""Real-env helpers: episode scoring against hand-made trajectories, video frames, summaries."""
+"""Real-env helpers: episode scoring against hand-made trajectories, video frames, summaries,
+the evaluation columns."""
 
 from __future__ import annotations
 
@@ -11,14 +12,17 @@ from tensordict import TensorDict
 
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import (
+    EVAL_EPISODES,
     episode_metrics,
     evaluate_policy,
+    evaluation_metrics,
     make_real_env,
     summarise,
     write_video,
 )
 
 UPRIGHT = [0.0, math.pi, 0.0, 0.0]
+HANGING = [0.0, 0.0, 0.0, 0.0]  # the tip 1.0 m below the upright target
 
 
 def trajectory(states: list[list[float]], rewards: list[float], violated: list[bool]):
@@ -45,15 +49,28 @@ def test_episode_metrics_of_a_held_upright_pole():
         "task_return": pytest.approx(12.0),  # r = 1 at the target
         "violation": 0.0,
         "success": 1.0,  # the last 10 states are at the target
+        "holds_at_end": 1.0,
+        "final_distance": pytest.approx(0.0, abs=1e-12),
         "env_steps": 12,
     }
+
+
+def test_episode_metrics_of_a_pole_held_mid_episode_then_dropped():
+    task = get_task("cartpole")
+    states = [HANGING] * 5 + [UPRIGHT] * 10 + [HANGING] * 6
+    m = episode_metrics(task, trajectory(states, [0.0] * 20, [False] * 20))
+    assert (m["success"], m["holds_at_end"]) == (1.0, 0.0)
+    assert m["final_distance"] == pytest.approx(1.0)
+    shorter = [HANGING] * 6 + [UPRIGHT] * 9 + [HANGING] * 6  # held for 9 states only
+    m = episode_metrics(task, trajectory(shorter, [0.0] * 20, [False] * 20))
+    assert (m["success"], m["holds_at_end"]) == (0.0, 0.0)
 
 
 def test_episode_metrics_of_a_violating_episode():
     task = get_task("cartpole")
     states = [UPRIGHT] * 12 + [[0.6, math.pi, 0.0, 0.0]]
     m = episode_metrics(task, trajectory(states, [1.0] * 11 + [-0.5], [False] * 11 + [True]))
-    assert (m["return"], m["violation"], m["success"]) == (10.5, 1.0, 0.0)
+    assert (m["return"], m["violation"], m["success"], m["holds_at_end"]) == (10.5, 1.0, 0.0, 0.0)
 
 
 def test_episode_metrics_of_a_hanging_pole():
@@ -88,12 +105,66 @@ def test_write_video_as_mp4(tmp_path):
 
 def test_summarise():
     results = [
-        {"return": 1.0, "success": 1.0, "violation": 0.0},
-        {"return": 3.0, "success": 0.0, "violation": 1.0},
+        {"return": 1.0, "task_return": 2.0, "final_distance": 0.5, "success": 1.0},
+        {"return": 3.0, "task_return": 4.0, "final_distance": 1.5, "success": 0.0},
+        {"return": 2.0, "task_return": 3.0, "final_distance": 1.0, "success": 1.0},
     ]
+    for result, holds, violation in zip(results, (1.0, 0.0, 0.0), (0.0, 1.0, 1.0), strict=True):
+        result.update(holds_at_end=holds, violation=violation)
     assert summarise(results) == {
-        "episodes": 2,
+        "episodes": 3,
         "mean_return": 2.0,
-        "success_rate": 0.5,
-        "violations": 1,
+        "mean_task_return": 3.0,
+        "mean_final_distance": 1.0,
+        "success_rate": pytest.approx(2 / 3),
+        "holds_at_end_rate": pytest.approx(1 / 3),
+        "violation_rate": pytest.approx(2 / 3),
+        "violations": 2,
     }
+
+
+def push(force: float):
+    """A constant-force policy (as a TensorDict callable)."""
+    return lambda td: td.set("action", torch.full((1,), force))
+
+
+def recording(force: float, seen: list):
+    """A constant-force policy that appends every observation it acts on to ``seen``."""
+
+    def policy(td):
+        seen.append(td["observation"].clone())
+        return td.set("action", torch.full((1,), force))
+
+    return policy
+
+
+def test_evaluation_episode_i_starts_from_seed_plus_i_whatever_the_policy():
+    task = get_task("cartpole")
+    env = make_real_env(task)  # one env reused, as the training loop does
+    expected = []
+    for index in range(3):
+        env.set_seed(100 + index)
+        expected.append(env.reset()["observation"])
+    for force in (0.0, 10.0):  # no force keeps the cart in bounds, full force violates
+        seen = []
+        results, _ = evaluate_policy(task, recording(force, seen), episodes=3, seed=100, env=env)
+        first_steps = [sum(r["env_steps"] for r in results[:i]) for i in range(3)]
+        starts = [seen[i] for i in first_steps]
+        torch.testing.assert_close(torch.stack(starts), torch.stack(expected), rtol=0, atol=0)
+    assert len({float(x[0]) for x in expected}) == 3  # each episode its own start
+
+
+def test_evaluation_metrics_are_the_rates_and_means_of_the_rollouts():
+    task = get_task("cartpole")
+    env = make_real_env(task)
+    m = evaluation_metrics(task, push(10.0), seed=7, env=env, episodes=3)
+    results, _ = evaluate_policy(task, push(10.0), episodes=3, seed=7, env=env)
+    assert m["violation_rate"] == 1.0 and m["success_rate"] == 0.0  # pushed out of bounds
+    assert m["eval_task_return"] == pytest.approx(sum(r["task_return"] for r in results) / 3)
+    final = sum(r["final_distance"] for r in results) / 3
+    assert m["eval_final_distance"] == pytest.approx(final)
+    still = evaluation_metrics(task, push(0.0), seed=7, env=env, episodes=3)
+    results, _ = evaluate_policy(task, push(0.0), episodes=3, seed=7, env=env)
+    assert still["violation_rate"] == sum(r["violation"] for r in results) / 3 < 1.0
+    assert still["eval_final_distance"] > 0.5  # the pole never rose
+    assert EVAL_EPISODES == 20

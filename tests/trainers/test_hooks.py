@@ -17,6 +17,7 @@ from torchrl_safetraj.trainers.hooks import (
     LastSafePolicy,
     LRDecay,
     ModelRefit,
+    PolicyEvaluation,
     PolicyStepper,
     RunState,
     UpdateStats,
@@ -305,6 +306,66 @@ def test_episode_log_joins_the_episode_and_the_preceding_update():
         "policy",
     )
     assert math.isnan(first["expected_return"]) and last["expected_return"] == 5.0
+    assert math.isnan(first["success_rate"]) and math.isnan(last["success_rate"])  # not given
     assert last["total_env_steps"] == random_episode.numel() + second.numel()
     assert last["return"] == pytest.approx(float(second["next", "reward"].sum()))
     assert state.update == {} and state.episodes_done == 2
+
+
+def test_metric_columns_put_holds_at_end_after_success_and_the_rates_with_the_update():
+    columns = list(METRIC_COLUMNS)
+    assert columns[columns.index("success") + 1] == "holds_at_end"
+    update = columns[columns.index("expected_return") :]
+    assert {"success_rate", "violation_rate", "eval_task_return", "eval_final_distance"} <= set(
+        update
+    )
+
+
+def _policy_evaluation(evaluate) -> tuple[PolicyEvaluation, RunState]:
+    state = RunState(random_episodes=1, episodes=2)
+    state.episodes_done = 1  # after the random episode: the update ran
+    refit, stats = _refit(state)
+    state.update = {"gp_fit_s": 0.5, "num_data": 50}
+    return PolicyEvaluation(state=state, refit=refit, stats=stats, evaluate=evaluate), state
+
+
+def test_policy_evaluation_puts_the_scores_in_the_row_of_the_next_episode():
+    calls = []
+
+    def evaluate(next_episode: int) -> dict[str, float]:
+        calls.append(next_episode)
+        return {"success_rate": 0.25, "violation_rate": 0.1, "eval_task_return": 3.0}
+
+    hook, state = _policy_evaluation(evaluate)
+    hook(TensorDict())
+    assert calls == [0]  # the first learned episode runs the new policy
+    assert (state.update["success_rate"], state.update["violation_rate"]) == (0.25, 0.1)
+    assert state.update["gp_fit_s"] == 0.5 and "policy_opt_s" in state.update
+    rows = []
+    EpisodeLog(state=state, task=get_task("cartpole"), write=rows.append)(_short_episode())
+    assert (rows[0]["episode"], rows[0]["success_rate"], rows[0]["eval_task_return"]) == (
+        0,
+        0.25,
+        3.0,
+    )
+    assert math.isnan(rows[0]["eval_final_distance"])  # not returned: NaN
+
+
+def test_policy_evaluation_refuses_a_column_the_row_does_not_have():
+    hook, _ = _policy_evaluation(lambda _: {"success_rte": 0.5})
+    with pytest.raises(ValueError, match=r"evaluate returned \['success_rte'\], which are not"):
+        hook(TensorDict())
+
+
+def _short_episode() -> TensorDict:
+    """Three hand-made real steps of the hanging cart-pole, nothing violated."""
+    obs = torch.zeros(3, 4, dtype=torch.float64)
+    return TensorDict(
+        {
+            "observation": obs,
+            ("next", "observation"): obs,
+            ("next", "reward"): torch.zeros(3, 1),
+            ("next", "violated"): torch.zeros(3, 1, dtype=torch.bool),
+        },
+        batch_size=[3],
+    )

@@ -39,10 +39,14 @@ def test_log_episode_writes_numeric_columns_and_skips_nan(run):
     row = {key: math.nan for key in METRIC_COLUMNS}
     row.update(episode=-1, phase="random", env_steps=13, total_env_steps=13)
     row.update({"return": -0.5, "violation": 1.0, "success": 0.0, "wall_time_s": 0.1})
+    row.update({"holds_at_end": 0.0, "success_rate": 0.25, "eval_task_return": 4.5})
     run_logging.log_episode(logger, row, step=0)
     scalars = run.path / "logs" / "cartpole-rejection-seed0" / "scalars"
     logged = {p.stem for p in scalars.iterdir()}
     assert {"return", "violation", "success", "env_steps", "episode"} <= logged
+    assert {"holds_at_end", "success_rate", "eval_task_return"} <= logged
+    assert "violation_rate" not in logged  # NaN
+    assert (scalars / "success_rate.csv").read_text().strip() == "0,0.25"
     assert "expected_return" not in logged and "phase" not in logged  # NaN and text skipped
     assert (scalars / "return.csv").read_text().strip() == "0,-0.5"
     assert (scalars / "episode.csv").read_text().strip() == "0,-1.0"

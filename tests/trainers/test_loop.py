@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import imageio.v2 as imageio
 import pytest
 import torch
@@ -10,11 +12,13 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.evaluate import evaluation_metrics
 from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
 from torchrl_safetraj.trainers.loop import Run, load_policy
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 TINY = dict(episodes=2, policy_steps=3, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20)
+EVAL_EPISODES = 4  # real rollouts per policy evaluation (20 in a real run)
 
 
 def tiny_config(tmp_path, **overrides) -> TrainConfig:
@@ -28,7 +32,7 @@ def finished(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("runs")
     config = tiny_config(tmp_path, safety="penalty")
     run = RunDir.create(config.run_dir, config)
-    session = Run(config, run)
+    session = Run(config, run, eval_episodes=EVAL_EPISODES)
     initial = {k: v.clone() for k, v in session.exp.policy.state_dict().items()}
     rows = session.train()
     return config, run, session, initial, rows
@@ -46,6 +50,21 @@ def test_one_row_per_real_episode(finished):
     assert rows[-1]["total_env_steps"] == sum(r["env_steps"] for r in rows)
     assert [r["wall_time_s"] for r in rows] == sorted(r["wall_time_s"] for r in rows)
     assert all(r["violation"] in (0.0, 1.0) and r["success"] in (0.0, 1.0) for r in rows)
+    assert all(r["holds_at_end"] <= r["success"] for r in rows)
+
+
+def test_each_policy_row_holds_the_evaluation_of_the_policy_it_ran(finished):
+    config, _, session, _, rows = finished
+    fractions = {k / EVAL_EPISODES for k in range(EVAL_EPISODES + 1)}
+    assert all(math.isnan(rows[0][key]) for key in ("success_rate", "eval_task_return"))
+    for row in rows[1:]:
+        assert row["success_rate"] in fractions and row["violation_rate"] in fractions
+        assert row["eval_task_return"] >= 0.0 and row["eval_final_distance"] >= 0.0
+    # the last episode ran the final policy: scoring it again from the same seeds gives its row
+    again = evaluation_metrics(
+        session.exp.task, session.exp.actor, seed=config.seed + 20_000, episodes=EVAL_EPISODES
+    )
+    assert again == {key: rows[-1][key] for key in again}
 
 
 def test_replay_buffer_and_gp_hold_every_real_transition(finished):

@@ -1,24 +1,32 @@
-"""The paper's two panels: episode alignment across runs and the PNG."""
+"""The paper's two panels and the rates: episode alignment across runs and the PNG."""
 
 from __future__ import annotations
 
+import csv
 import math
 
 import numpy as np
 import pytest
 
+from torchrl_safetraj.trainers import plots
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
 from torchrl_safetraj.trainers.plots import episode_table, plot_runs
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 
-def make_run(path, returns, violations, **config):
+def make_run(path, returns, violations, rates=None, **config):
+    """A run folder whose episodes ``-1, 0, ..`` have these returns, violations and
+    ``(success_rate, violation_rate)`` pairs (NaN without ``rates``)."""
     run = RunDir.create(path, TrainConfig(**config).resolve())
-    for episode, (ret, vio) in enumerate(zip(returns, violations, strict=True), start=-1):
+    rates = [(math.nan, math.nan)] * len(returns) if rates is None else rates
+    for episode, (ret, vio, (success_rate, violation_rate)) in enumerate(
+        zip(returns, violations, rates, strict=True), start=-1
+    ):
         row = {key: math.nan for key in METRIC_COLUMNS}
         row.update(episode=episode, phase="policy", env_steps=1, total_env_steps=1)
         row.update({"return": ret, "violation": vio})
+        row.update(success_rate=success_rate, violation_rate=violation_rate)
         run.append_metrics(row)
     return run
 
@@ -39,6 +47,37 @@ def test_plot_runs_writes_a_png_per_experiment_groups(tmp_path):
     ]
     out = plot_runs(runs, tmp_path / "panels.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_runs_draws_the_mean_rates_of_each_experiment(tmp_path, monkeypatch):
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)  # keep the figure to inspect it
+    nan = math.nan
+    runs = [
+        make_run(tmp_path / "a", [0.0, 1.0, 2.0], [0, 0, 1], [(nan, nan), (0.2, 0.1), (0.4, 0.3)]),
+        make_run(tmp_path / "b", [0.0, 1.0], [0, 0], [(nan, nan), (0.6, 0.0)], seed=1),
+    ]
+    plot_runs(runs, tmp_path / "panels.png")
+    (figure,) = figures
+    lines = {line.get_label(): line.get_ydata() for line in figure.axes[2].get_lines()}
+    assert set(lines) == {"cartpole-rejection: success rate", "cartpole-rejection: violation rate"}
+    np.testing.assert_allclose(lines["cartpole-rejection: success rate"], [nan, 0.4, 0.4])
+    np.testing.assert_allclose(lines["cartpole-rejection: violation rate"], [nan, 0.05, 0.3])
+
+
+def test_episode_table_of_a_column_older_runs_lack_is_nan(tmp_path):
+    run = make_run(tmp_path / "old", [0.0, 1.0], [0, 0])
+    rows = run.read_metrics()
+    run.metrics_path.unlink()  # rewrite metrics.csv without the rate columns
+    with open(run.metrics_path, "w", newline="") as f:
+        columns = [c for c in METRIC_COLUMNS if not c.endswith("_rate")]
+        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    episodes, values = episode_table([run], "success_rate")
+    np.testing.assert_array_equal(episodes, [-1, 0])
+    assert np.isnan(values).all()
+    assert plot_runs([run], tmp_path / "old.png").exists()
 
 
 def test_plot_runs_refuses_runs_without_episodes(tmp_path):

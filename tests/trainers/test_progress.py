@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 
@@ -16,12 +18,27 @@ def loss_out(kept: float, expected: float, rejected: float) -> TensorDict:
     )
 
 
+def row(*, episode: int, ret: float, success: float, violation: float, rate: float) -> dict:
+    """A metrics row with the columns the episode bar shows."""
+    return {
+        "episode": episode,
+        "return": ret,
+        "success": success,
+        "violation": violation,
+        "success_rate": rate,
+    }
+
+
 def test_bars_count_episodes_and_policy_steps():
-    progress = Progress(total_episodes=3, policy_steps=2, initial=1)
+    progress = Progress(total_episodes=4, policy_steps=2, initial=1)
     assert progress.episodes.n == 1
-    progress.episode({"episode": 0, "return": 1.5, "success": 0.0, "violation": 1.0})
+    progress.episode(row(episode=-1, ret=1.5, success=0.0, violation=1.0, rate=math.nan))
     assert progress.episodes.n == 2 and progress.violations == 1
-    assert "ret=1.50" in str(progress.episodes.postfix)
+    postfix = str(progress.episodes.postfix)
+    assert "ret=1.50" in postfix and "success=0" in postfix and "success_rate=-" in postfix
+    progress.episode(row(episode=0, ret=9.0, success=1.0, violation=0.0, rate=0.35))
+    postfix = str(progress.episodes.postfix)
+    assert "success=1" in postfix and "success_rate=35%" in postfix
     progress.start_update(0.25)
     progress.policy_step(loss_out(3.0, 2.5, 0.25))
     assert progress.steps.n == 1 and "J=2.50" in progress.steps.postfix
@@ -34,7 +51,7 @@ def test_bars_count_episodes_and_policy_steps():
 
 def test_disabled_progress_is_silent(capsys):
     progress = Progress(total_episodes=3, policy_steps=2, enabled=False)
-    progress.episode({"episode": 0, "return": 1.0, "success": 1.0, "violation": 0.0})
+    progress.episode(row(episode=0, ret=1.0, success=1.0, violation=0.0, rate=0.5))
     progress.start_update(0.1)
     progress.policy_step(loss_out(1.0, 1.0, 0.0))
     progress.close()

@@ -10,6 +10,8 @@ symbol (paper)         here
 :math:`c(x_t)`         :meth:`Task.penalty` (:attr:`Task.penalty_fn`, <= 0)
 :math:`R = r + c`      :meth:`Task.total_reward`
 violation              :meth:`Task.violation` (:attr:`Task.violation_fn`)
+success                :meth:`Task.success`: within ``success_tolerance`` for
+                       ``success_steps`` consecutive states, no violation
 =====================  ========================================================
 
 Every function maps a state batch of shape ``(*batch, D)`` to ``(*batch, 1)``; the reward
@@ -48,7 +50,9 @@ class Task:
         penalty_fn: ``(*batch, D) -> (*batch, 1)``, the smooth non-positive penalty ``c``.
         violation_fn: ``(*batch, D) -> (*batch, 1)`` bool, the hard constraint.
         success_tolerance: the task is solved when ``target_distance <= success_tolerance``...
-        success_steps: ...for the last ``success_steps`` states, with no violation.
+        success_steps: ...for at least ``success_steps`` consecutive states anywhere in an
+            episode without violation (:meth:`success`; :meth:`holds_at_end` asks for the
+            last ``success_steps``).
         features_fn: optional ``(*batch, D) -> (*batch, F)`` policy input features
             (e.g. sin/cos of angles); ``None`` means the raw state.
         feature_dim: ``F``, the width of ``features_fn``'s output (``D`` when it is ``None``).
@@ -58,7 +62,8 @@ class Task:
             (PILCO's choice, centres from ``p(x_0)``).
 
     Raises:
-        ValueError: if ``operating_std`` is not of shape ``(D,)``.
+        ValueError: if ``operating_std`` is not of shape ``(D,)``, or ``success_steps`` is not
+            a positive integer.
     """
 
     name: str
@@ -89,6 +94,11 @@ class Task:
             raise ValueError(
                 f"Task {self.name!r}: operating_std must have shape ({self.obs_dim},) like the "
                 f"state, got {tuple(self.operating_std.shape)}."
+            )
+        if not (isinstance(self.success_steps, int) and self.success_steps >= 1):
+            raise ValueError(
+                f"Task {self.name!r}: success_steps must be an integer >= 1 (1: one state "
+                f"within success_tolerance is enough), got {self.success_steps!r}."
             )
 
     # -- the three state functions -------------------------------------------------
@@ -123,7 +133,30 @@ class Task:
         return Independent(Normal(mean, std), 1)
 
     def success(self, states: Tensor) -> Tensor:
-        """Whether trajectories solve the task.
+        """Whether trajectories solve the task, as the pathwise-PILCO reference counts it.
+
+        Args:
+            states: visited states, shape ``(*batch, T, D)`` (time second to last).
+
+        Returns:
+            bool tensor of shape ``(*batch,)``: ``target_distance <= success_tolerance`` for at
+            least ``success_steps`` consecutive states anywhere in the trajectory, and no state
+            violates the constraint.
+
+        Examples:
+            The cart-pole's pole held upright for 10 steps mid-episode, then dropped:
+
+            >>> from torchrl_safetraj.tasks import get_task
+            >>> task = get_task("cartpole")  # tip within 0.1 m for 10 consecutive states
+            >>> hanging, upright = torch.zeros(4), torch.tensor([0.0, torch.pi, 0.0, 0.0])
+            >>> swing = torch.stack([hanging] * 5 + [upright] * 10 + [hanging] * 5)
+            >>> task.success(swing), task.holds_at_end(swing)
+            (tensor(True), tensor(False))
+        """
+        return self._held(states).any(dim=-1) & self._safe(states)
+
+    def holds_at_end(self, states: Tensor) -> Tensor:
+        """The stricter criterion: the trajectory *ends* at the target.
 
         Args:
             states: visited states, shape ``(*batch, T, D)`` (time second to last).
@@ -132,9 +165,17 @@ class Task:
             bool tensor of shape ``(*batch,)``: the last ``success_steps`` states are within
             ``success_tolerance`` of the target and no state violates the constraint.
         """
-        if states.shape[-2] < self.success_steps:
-            return torch.zeros(states.shape[:-2], dtype=torch.bool, device=states.device)
-        tail = self.target_distance(states[..., -self.success_steps :, :])
-        near = (tail <= self.success_tolerance).all(dim=-1).all(dim=-1)
-        safe = ~self.violation(states).any(dim=-1).any(dim=-1)
-        return near & safe
+        return self._held(states)[..., -1:].any(dim=-1) & self._safe(states)
+
+    def _held(self, states: Tensor) -> Tensor:
+        """``(*batch, T - success_steps + 1)`` bool (empty when ``T`` is shorter): entry ``t``
+        says states ``t .. t + success_steps - 1`` are all within the tolerance."""
+        k = self.success_steps
+        near = self.target_distance(states)[..., 0] <= self.success_tolerance  # (*batch, T)
+        # count[..., t]: near states before t, so a window's count is a difference of two
+        count = torch.nn.functional.pad(near.cumsum(dim=-1), (1, 0))  # (*batch, T + 1)
+        return count[..., k:] - count[..., :-k] == k
+
+    def _safe(self, states: Tensor) -> Tensor:
+        """``(*batch,)`` bool: no state of the trajectory violates the constraint."""
+        return ~self.violation(states).any(dim=-1).any(dim=-1)

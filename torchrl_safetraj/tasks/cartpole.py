@@ -156,7 +156,11 @@ def cartpole_derivatives(state: Array, force: Array, params: CartPoleParams) -> 
     """
     _check_last_dim(state, 4, "state")
     _check_last_dim(force, 1, "force")
-    xp = _namespace(state)
+    return _derivatives(state, force, params, _namespace(state))
+
+
+def _derivatives(state: Array, force: Array, params: CartPoleParams, xp) -> Array:
+    """:func:`cartpole_derivatives` without the checks (RK4 calls it 160 times a step)."""
     big_m, m, l = params.cart_mass, params.pole_mass, params.pole_length  # noqa: E741
     b, g = params.friction, params.gravity
     theta, x_dot, theta_dot = state[..., 1], state[..., 2], state[..., 3]
@@ -167,6 +171,8 @@ def cartpole_derivatives(state: Array, force: Array, params: CartPoleParams) -> 
     theta_acc = (
         -3.0 * m * l * theta_dot**2 * sin * cos - 6.0 * (big_m + m) * g * sin - 6.0 * net * cos
     ) / (l * den)
+    if xp is np and state.ndim == force.ndim == 1:  # one state (the gymnasium env): scalars,
+        return np.array([x_dot, theta_dot, x_acc, theta_acc])  # 3x faster than broadcast + stack
     return xp.stack(_BROADCAST[xp](x_dot, theta_dot, x_acc, theta_acc), -1)
 
 
@@ -204,12 +210,15 @@ def cartpole_step(
     """
     if substeps < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps!r}.")
+    _check_last_dim(state, 4, "state")
+    _check_last_dim(force, 1, "force")
+    xp = _namespace(state)
     h = dt / substeps
     for _ in range(substeps):
-        k1 = cartpole_derivatives(state, force, params)
-        k2 = cartpole_derivatives(state + 0.5 * h * k1, force, params)
-        k3 = cartpole_derivatives(state + 0.5 * h * k2, force, params)
-        k4 = cartpole_derivatives(state + h * k3, force, params)
+        k1 = _derivatives(state, force, params, xp)
+        k2 = _derivatives(state + 0.5 * h * k1, force, params, xp)
+        k3 = _derivatives(state + 0.5 * h * k2, force, params, xp)
+        k4 = _derivatives(state + h * k3, force, params, xp)
         state = state + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return state
 

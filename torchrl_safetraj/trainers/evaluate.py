@@ -4,7 +4,10 @@ The real env is the registered gymnasium env in TorchRL's ``GymEnv`` with
 :class:`~torchrl_safetraj.transforms.SafetyRejection` ``(terminate=True)``: an episode ends at
 its first constraint violation (paper, Sec. IV-B). Episode metrics follow the paper's two
 panels (Figs. 2 and 4): the cumulative reward ``sum_t R(x_t)`` with ``R = r + c`` as the env
-reports it, and whether the trajectory violated the constraint.
+reports it, and whether the trajectory violated the constraint. After every policy update the
+new policy is also scored on :data:`EVAL_EPISODES` real rollouts from fixed seeds
+(:func:`evaluation_metrics`), so that the success and violation rates of different policies
+are measured on the same start states.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from torchrl_safetraj.transforms.safety import SafetyRejection
 
 #: gymnasium id of each task's real environment.
 ENV_IDS = {"cartpole": "SafeCartPole-v0", "panda": "SafePandaReach-v0"}
+#: real rollouts that score each new policy during training (:func:`evaluation_metrics`).
+EVAL_EPISODES = 20
 
 
 def make_real_env(task: Task, *, render: bool = False) -> EnvBase:
@@ -55,8 +60,10 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
 
     Returns:
         ``return`` (sum of the env reward ``R = r + c``), ``task_return`` (sum of ``r``),
-        ``violation`` (0/1: the episode broke the constraint), ``success`` (0/1:
-        :meth:`Task.success` on the visited states ``x_0 .. x_T``) and ``env_steps`` (``T``).
+        ``violation`` (0/1: the episode broke the constraint), ``success`` and
+        ``holds_at_end`` (0/1: :meth:`Task.success` and :meth:`Task.holds_at_end` on the
+        visited states ``x_0 .. x_T``), ``final_distance`` (``task.target_distance(x_T)``)
+        and ``env_steps`` (``T``).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -76,6 +83,8 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         "task_return": float(task.reward(next_obs.to(torch.float64)).sum()),
         "violation": float(episode.get(("next", "violated"))[-1].any()),
         "success": float(task.success(states)),
+        "holds_at_end": float(task.holds_at_end(states)),
+        "final_distance": float(task.target_distance(states[-1])),
         "env_steps": int(episode.numel()),
     }
 
@@ -95,11 +104,12 @@ def evaluate_policy(
         task: the task.
         policy: a TensorDict module writing ``"action"`` from ``"observation"``.
         episodes: number of evaluation episodes.
-        seed: seed of the env (initial states).
+        seed: episode ``i`` starts from the env seeded with ``seed + i``: the same initial
+            states for any policy.
         video_path: if given, the first episode is rendered and written there (GIF or MP4,
             by the suffix).
         env: the env to run on (default: a fresh :func:`make_real_env`, rendering when
-            ``video_path`` is given). It is re-seeded with ``seed``.
+            ``video_path`` is given).
 
     Returns:
         one :func:`episode_metrics` dict per episode, and the first episode's frames
@@ -107,10 +117,10 @@ def evaluate_policy(
     """
     if env is None:
         env = make_real_env(task, render=video_path is not None)
-    env.set_seed(seed)
     results, frames = [], None
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for index in range(episodes):
+            env.set_seed(seed + index)
             traj = env.rollout(task.horizon, policy, break_when_any_done=True)
             results.append(episode_metrics(task, traj))
             if index == 0 and video_path is not None:
@@ -135,19 +145,76 @@ def write_video(path: str | Path, traj: TensorDictBase, *, fps: float) -> np.nda
 
 
 def summarise(results: list[dict[str, float]]) -> dict[str, float]:
-    """Mean return, success rate and number of violating episodes over ``results``."""
+    """Means and rates over ``results`` (:func:`episode_metrics` dicts).
+
+    Returns:
+        ``episodes``, ``mean_return``, ``mean_task_return``, ``mean_final_distance``, the
+        fractions of episodes that succeed (``success_rate``), hold at the end
+        (``holds_at_end_rate``) and violate (``violation_rate``), and the number of violating
+        episodes (``violations``).
+    """
     n = len(results)
+
+    def mean(key: str) -> float:
+        return sum(r[key] for r in results) / n
+
     return {
         "episodes": n,
-        "mean_return": sum(r["return"] for r in results) / n,
-        "success_rate": sum(r["success"] for r in results) / n,
+        "mean_return": mean("return"),
+        "mean_task_return": mean("task_return"),
+        "mean_final_distance": mean("final_distance"),
+        "success_rate": mean("success"),
+        "holds_at_end_rate": mean("holds_at_end"),
+        "violation_rate": mean("violation"),
         "violations": int(sum(r["violation"] for r in results)),
+    }
+
+
+def evaluation_metrics(
+    task: Task,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    *,
+    seed: int,
+    env: EnvBase | None = None,
+    episodes: int = EVAL_EPISODES,
+) -> dict[str, float]:
+    """The evaluation columns of ``metrics.csv``: ``policy`` on ``episodes`` real rollouts.
+
+    Args:
+        task: the task.
+        policy: a TensorDict module writing ``"action"`` from ``"observation"``.
+        seed: the rollouts start from the env seeded with ``seed, seed + 1, ...``; keep it
+            fixed to compare policies on the same start states.
+        env: the env to run on, reused across calls (default: a fresh :func:`make_real_env`).
+        episodes: number of rollouts.
+
+    Returns:
+        ``success_rate`` and ``violation_rate`` (fractions of the rollouts),
+        ``eval_task_return`` (mean task return) and ``eval_final_distance`` (mean
+        ``target_distance`` of the last state).
+
+    Examples:
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> no_force = lambda td: td.set("action", torch.zeros(1))
+        >>> m = evaluation_metrics(get_task("cartpole"), no_force, seed=0, episodes=2)
+        >>> sorted(m), m["success_rate"], m["violation_rate"]
+        (['eval_final_distance', 'eval_task_return', 'success_rate', 'violation_rate'], 0.0, 0.0)
+    """
+    results, _ = evaluate_policy(task, policy, episodes=episodes, seed=seed, env=env)
+    summary = summarise(results)
+    return {
+        "success_rate": summary["success_rate"],
+        "violation_rate": summary["violation_rate"],
+        "eval_task_return": summary["mean_task_return"],
+        "eval_final_distance": summary["mean_final_distance"],
     }
 
 
 __all__ = [
     "ENV_IDS",
+    "EVAL_EPISODES",
     "episode_metrics",
+    "evaluation_metrics",
     "evaluate_policy",
     "make_real_env",
     "summarise",

@@ -13,7 +13,8 @@ Trainer stage               here
 ``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
 ``post_optim``              :class:`LRDecay`: exponential decay over the K steps
 ``post_steps``              ``UpdateWeights``: the collector runs the new policy
-``post_steps_log``          :class:`PolicyEvaluation`: time the update, plots, GIF
+``post_steps_log``          :class:`PolicyEvaluation`: time the update, score the new policy
+                            on real rollouts, plots, GIF
 ==========================  ====================================================================
 
 Two rules keep rejection sampling from freezing the policy where every imagined trajectory
@@ -50,10 +51,16 @@ METRIC_COLUMNS = (
     "task_return",
     "violation",
     "success",
+    "holds_at_end",
+    "final_distance",
     "env_steps",
     "total_env_steps",
     "wall_time_s",
     "expected_return",
+    "success_rate",
+    "violation_rate",
+    "eval_task_return",
+    "eval_final_distance",
     "frac_rejected",
     "resample_attempts",
     "skipped_updates",
@@ -460,12 +467,17 @@ class EpisodeLog(TrainerHookBase):
 class PolicyEvaluation(TrainerHookBase):
     """After the policy steps: record the update's stats and evaluate the new policy.
 
+    Everything recorded here lands in the metrics row of the episode the new policy runs next.
+
     Args:
         state: the :class:`RunState`.
         refit: the :class:`ModelRefit` hook (start time of the update).
         stats: the update's :class:`UpdateStats`.
-        evaluate: called with the index of the episode the new policy will run next
-            (e.g. writes a GIF of an evaluation episode); ``None`` to skip.
+        evaluate: called with the index of the episode the new policy will run next; returns
+            the columns it scores the policy with (e.g.
+            :func:`~torchrl_safetraj.trainers.evaluate.evaluation_metrics`: success and
+            violation rates on real rollouts), and may write a GIF. ``None`` leaves those
+            columns NaN.
     """
 
     def __init__(
@@ -474,7 +486,7 @@ class PolicyEvaluation(TrainerHookBase):
         state: RunState,
         refit: ModelRefit,
         stats: UpdateStats,
-        evaluate: Callable[[int], None] | None = None,
+        evaluate: Callable[[int], dict[str, float]] | None = None,
     ) -> None:
         self.state = state
         self.refit = refit
@@ -487,7 +499,15 @@ class PolicyEvaluation(TrainerHookBase):
         self.state.update["policy_opt_s"] = time.perf_counter() - self.refit.started
         self.state.update.update(self.stats.summary())
         if self.evaluate is not None:
-            self.evaluate(self.state.next_episode)
+            columns = self.evaluate(self.state.next_episode)
+            unknown = sorted(set(columns) - set(_UPDATE_COLUMNS))
+            if unknown:
+                raise ValueError(
+                    f"PolicyEvaluation: evaluate returned {unknown}, which are not update "
+                    f"columns of METRIC_COLUMNS; expected some of {list(_UPDATE_COLUMNS)} (add a "
+                    "new column to METRIC_COLUMNS after 'expected_return')."
+                )
+            self.state.update.update(columns)
 
     def register(self, trainer: Trainer, name: str = "policy_evaluation") -> None:
         trainer.register_op("post_steps_log", self)

@@ -40,7 +40,12 @@ from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.evaluate import evaluate_policy, make_real_env
+from torchrl_safetraj.trainers.evaluate import (
+    EVAL_EPISODES,
+    evaluate_policy,
+    evaluation_metrics,
+    make_real_env,
+)
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
     LastSafePolicy,
@@ -184,6 +189,8 @@ class Run:
         run: the run folder (created, or opened for resume).
         resume: load the folder's checkpoint before training.
         logger: a TorchRL logger (default: :func:`~.logging.make_logger`).
+        eval_episodes: real rollouts that score each new policy (the ``success_rate``,
+            ``violation_rate``, ``eval_*`` columns of ``metrics.csv``).
     """
 
     def __init__(
@@ -193,15 +200,18 @@ class Run:
         *,
         resume: bool = False,
         logger: Logger | None = None,
+        eval_episodes: int = EVAL_EPISODES,
     ) -> None:
         self.config = config
         self.run = run
+        self.eval_episodes = eval_episodes
         self.exp = exp = build(config)
         self.logger = make_logger(config, run) if logger is None else logger
         state = exp.state
         stats = UpdateStats()
         self.progress = None
-        self._eval_env = None
+        self._eval_env = None  # the real env of the evaluation rollouts, reused
+        self._video_env = None  # the same, rendering
         self.trainer = trainer = Trainer(
             collector=exp.collector,
             total_frames=state.total_episodes * exp.task.horizon,
@@ -276,22 +286,32 @@ class Run:
         if self.progress is not None:
             self.progress.policy_step(out)
 
-    def _evaluate(self, next_episode: int) -> None:
-        """After an update: plots, and a GIF of the new policy on an evaluation episode."""
+    def _evaluate(self, next_episode: int) -> dict[str, float]:
+        """After an update: the new policy's evaluation columns (``eval_episodes`` real
+        rollouts, from the same seeds after every update), plots, and a GIF of one episode."""
         if self.progress is not None:
             self.progress.close_update()
+        if self._eval_env is None:
+            self._eval_env = make_real_env(self.exp.task)
+        columns = evaluation_metrics(
+            self.exp.task,
+            self.exp.actor,
+            seed=self.config.seed + 20_000,
+            env=self._eval_env,
+            episodes=self.eval_episodes,
+        )
         plot = plot_runs([self.run], self.run.plot_path)
         frames = None
         if self.config.video:
-            if self._eval_env is None:
-                self._eval_env = make_real_env(self.exp.task, render=True)
+            if self._video_env is None:
+                self._video_env = make_real_env(self.exp.task, render=True)
             _, frames = evaluate_policy(
                 self.exp.task,
                 self.exp.actor,
                 episodes=1,
                 seed=self.config.seed + 10_000 + next_episode,
                 video_path=self.run.video_path,
-                env=self._eval_env,
+                env=self._video_env,
             )
         log_media(
             self.logger,
@@ -300,14 +320,16 @@ class Run:
             fps=1.0 / self.exp.task.dt,
             step=self.exp.state.episodes_done,
         )
+        return columns
 
     def _finish(self) -> None:
         if self.progress is not None:
             self.progress.close()
         if self.run.read_metrics():
             plot_runs([self.run], self.run.plot_path)
-        if self._eval_env is not None:
-            self._eval_env.close()
+        for env in (self._eval_env, self._video_env):
+            if env is not None:
+                env.close()
 
     # -- running -------------------------------------------------------------------------
     def train(self) -> list[dict]:

@@ -1,8 +1,10 @@
-"""The paper's two panels (Figs. 2 and 4) from one or more run folders.
+"""The paper's two panels (Figs. 2 and 4) and the evaluation rates, from run folders.
 
 (a) the cumulative reward ``sum_t R(x_t)`` of each real episode: per experiment, the mean
 over its runs (seeds) and a band of one standard deviation (and the min-max range, lighter);
-(b) the number of constraint-violating trajectories per episode, summed over the runs.
+(b) the number of constraint-violating trajectories per episode, summed over the runs;
+(c) the ``success_rate`` and ``violation_rate`` of the policy each episode ran, on its
+evaluation rollouts, mean over the runs (random episodes have none).
 Runs are grouped by experiment name (``<task>-<safety>`` by default), so
 ``safetraj plot runs/*`` compares the safety modes like the paper does.
 """
@@ -10,6 +12,7 @@ Runs are grouped by experiment name (``<task>-<safety>`` by default), so
 from __future__ import annotations
 
 import os
+import warnings
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,8 +28,11 @@ from torchrl_safetraj.trainers.run_dir import RunDir  # noqa: E402
 
 def episode_table(runs: Sequence[RunDir], column: str) -> tuple[np.ndarray, np.ndarray]:
     """``(episodes (E,), values (R, E))`` of ``column`` over ``R`` runs, NaN where a run is
-    shorter; episodes are the union of the runs' episode indices."""
-    tables = [{int(row["episode"]): row[column] for row in run.read_metrics()} for run in runs]
+    shorter or has no such column (older runs); episodes are the union of the runs' episode
+    indices."""
+    tables = [
+        {int(row["episode"]): row.get(column, np.nan) for row in run.read_metrics()} for run in runs
+    ]
     episodes = np.array(sorted(set().union(*tables)), dtype=int)
     values = np.full((len(runs), len(episodes)), np.nan)
     for r, table in enumerate(tables):
@@ -35,8 +41,15 @@ def episode_table(runs: Sequence[RunDir], column: str) -> tuple[np.ndarray, np.n
     return episodes, values
 
 
+def _mean_over_runs(values: np.ndarray) -> np.ndarray:
+    """``(E,)`` mean over the runs ``(R, E)``, NaN where every run is NaN (no warning)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "Mean of empty slice"
+        return np.nanmean(values, 0)
+
+
 def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
-    """Draws both panels for ``runs`` into the PNG at ``path`` and returns the path.
+    """Draws the three panels for ``runs`` into the PNG at ``path`` and returns the path.
 
     Raises:
         ValueError: if no run has a finished episode yet.
@@ -48,7 +61,7 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     if not groups:
         names = ", ".join(str(run.path) for run in runs)
         raise ValueError(f"no finished episode to plot in {names}; metrics.csv is empty.")
-    fig, (ax_ret, ax_vio) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax_ret, ax_vio, ax_rate) = plt.subplots(1, 3, figsize=(16, 4))
     for color, (name, members) in zip(plt.cm.tab10.colors, sorted(groups.items()), strict=False):
         episodes, returns = episode_table(members, "return")
         mean, std = np.nanmean(returns, 0), np.nanstd(returns, 0)
@@ -60,6 +73,11 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
             ax_ret.fill_between(episodes, low, high, color=color, alpha=0.1)
         _, violations = episode_table(members, "violation")
         ax_vio.step(episodes, np.nansum(violations, 0), where="mid", color=color, label=name)
+        for column, style in (("success_rate", "-"), ("violation_rate", "--")):
+            _, rates = episode_table(members, column)
+            rate = _mean_over_runs(rates)
+            label = f"{name}: {column.replace('_', ' ')}"
+            ax_rate.plot(episodes, rate, style, color=color, marker="o", ms=3, label=label)
     ax_ret.set(
         xlabel="episode (negative: random)",
         ylabel="cumulative reward  sum R",
@@ -70,8 +88,14 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
         ylabel="violating trajectories",
         title="(b) constraint violations, summed over runs",
     )
+    ax_rate.set(
+        xlabel="episode (negative: random)",
+        ylabel="fraction of evaluation rollouts",
+        ylim=(-0.05, 1.05),
+        title="(c) success and violation rate of each policy",
+    )
     ax_vio.yaxis.get_major_locator().set_params(integer=True)
-    for ax in (ax_ret, ax_vio):
+    for ax in (ax_ret, ax_vio, ax_rate):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()

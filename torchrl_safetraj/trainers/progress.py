@@ -9,8 +9,9 @@ from tqdm.auto import tqdm
 
 
 class Progress:
-    """Two ``tqdm`` bars: episodes (live return, success, violations) and policy steps
-    (live imagined return ``J`` and rejection rate).
+    """Two ``tqdm`` bars: episodes (live return, success, the success rate of the policy's
+    evaluation rollouts, violations) and policy steps (live imagined return ``J`` and
+    rejection rate).
 
     Args:
         total_episodes: ``J + E``.
@@ -38,10 +39,12 @@ class Progress:
         if self.episodes is None:
             return
         self.episodes.update(1)
+        rate = row["success_rate"]  # NaN for a random episode: no policy was evaluated
         self.episodes.set_postfix(
             ep=row["episode"],
             ret=f"{row['return']:.2f}",
             success=bool(row["success"]),
+            success_rate="-" if math.isnan(rate) else f"{rate:.0%}",
             violations=self.violations,
         )
 

@@ -8,7 +8,7 @@ file                   what it holds
 ``metrics.csv``        one row per real episode (:data:`~.hooks.METRIC_COLUMNS`)
 ``checkpoint/``        TorchRL ``Checkpoint`` after every episode: policy, loss, GP,
                        optimiser, replay buffer, collector, counters and RNG states
-``plots.png``          the paper's two panels for this run
+``plots.png``          the paper's two panels and the evaluation rates for this run
 ``eval_latest.gif``    the latest evaluation episode
 ``wandb/``, ``logs/``  the W&B (offline) run, or the CSV logger's files
 =====================  ==================================================================
