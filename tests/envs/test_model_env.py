@@ -81,6 +81,28 @@ def test_reward_without_penalty_and_scoped_override(make_linear_gp, box_task):
     assert bool((penalised["next", "reward"] < plain["next", "reward"] - 0.1).all())
 
 
+def test_widened_reward_scores_with_the_given_width_and_restores(env, box_task):
+    x0 = torch.tensor([[0.0, 0.0]] * P, dtype=torch.float64)  # 0.3 from the target
+    start = env.reset(TensorDict(observation=x0, batch_size=[P]))
+    policy = constant_policy(0.0, env)
+    with env.widened(1.0):
+        wide = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
+    assert env.reward_width is None
+    nxt = wide["next", "observation"]
+    torch.testing.assert_close(wide["next", "reward"], box_task.total_reward(nxt, width=1.0))
+    exact = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
+    torch.testing.assert_close(exact["next", "reward"], box_task.total_reward(nxt))
+    # off the target a wider reward is higher: 0.98 against 0.73 at 0.2 from it
+    assert bool((wide["next", "reward"] > exact["next", "reward"] + 0.05).all())
+
+
+@pytest.mark.parametrize("width", [0.0, -1.0, float("inf"), "wide"])
+def test_bad_reward_width_raises(env, width):
+    with pytest.raises(ValueError, match=r"reward_width must be a positive number or None"):
+        env.reward_width = width
+    assert env.reward_width is None
+
+
 def test_reset_draws_initial_states_and_fresh_paths(env, make_linear_gp, box_task):
     gp = env.world_model.gp
     draws = gp.draws

@@ -60,6 +60,8 @@ def test_names_and_paths():
         ({"video": "yes"}, r"video must be true or false, got 'yes'"),
         ({"name": "a/b"}, r"name must not contain '/', got 'a/b'"),
         ({"num_inducing": 0}, r"num_inducing must be an integer >= 1, got 0"),
+        ({"reward_width_start": 0.0}, r"reward_width_start must be a positive number or none"),
+        ({"reward_width_steps": 1.5}, r"reward_width_steps must be a number in \[0, 1\], got 1.5"),
     ],
 )
 def test_validation_names_field_and_value(overrides, message):

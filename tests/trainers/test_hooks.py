@@ -9,6 +9,8 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from torchrl_safetraj.envs.model_env import PathwiseModelEnv
+from torchrl_safetraj.models.world_model import GPWorldModel
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
@@ -19,6 +21,7 @@ from torchrl_safetraj.trainers.hooks import (
     ModelRefit,
     PolicyEvaluation,
     PolicyStepper,
+    RewardWidthSchedule,
     RunState,
     UpdateStats,
     WarmupPolicy,
@@ -186,6 +189,33 @@ def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():
     assert optimizer.param_groups[0]["lr"] == pytest.approx(0.001, rel=1e-9)
     decay.reset()
     assert optimizer.param_groups[0]["lr"] == 0.01
+
+
+def _model_env(make_linear_gp, box_task) -> PathwiseModelEnv:
+    gp = make_linear_gp([torch.zeros(2, 2, dtype=torch.float64)])
+    return PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+
+
+def test_reward_width_narrows_linearly_to_the_tasks_and_resets(make_linear_gp, box_task):
+    env = _model_env(make_linear_gp, box_task)
+    schedule = RewardWidthSchedule(env, initial=1.25, steps=4)
+    schedule.reset()
+    seen = [env.reward_width]
+    for _ in range(6):
+        schedule()
+        seen.append(env.reward_width)
+    # box_task's width is 0.25: 1.25 -> 0.25 in 4 steps, then the task's own (None)
+    assert seen[:4] == pytest.approx([1.25, 1.0, 0.75, 0.5])
+    assert seen[4:] == [None, None, None]
+    schedule.reset()
+    assert env.reward_width == 1.25
+
+
+def test_reward_width_schedule_of_zero_steps_is_the_tasks_width(make_linear_gp, box_task):
+    env = _model_env(make_linear_gp, box_task)
+    schedule = RewardWidthSchedule(env, initial=1.0, steps=0)
+    schedule.reset()
+    assert env.reward_width is None
 
 
 def test_warmup_policy_is_random_then_the_actor():

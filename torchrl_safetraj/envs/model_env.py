@@ -19,6 +19,7 @@ never reset, so no row stitches two trajectories together.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -44,6 +45,9 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         num_paths: ``P``, the batch size.
         include_penalty: reward ``r + c`` (default) or ``r``. :class:`PILCOLoss` overrides
             this for the duration of its rollouts only, via :meth:`penalty`.
+        reward_width: the width ``r`` is scored with; ``None`` (default) is the task's
+            (the paper's). Set it, or use :meth:`widened`, to optimise a smoother surrogate
+            with the same maximiser (:class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
         resample_on_reset: draw fresh paths on every full reset (default). A partial reset
             (a ``"_reset"`` mask) never redraws: the other rows keep their function.
         device: the env's device.
@@ -82,6 +86,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         task: Task,
         num_paths: int,
         include_penalty: bool = True,
+        reward_width: float | None = None,
         resample_on_reset: bool = True,
         device: torch.device | str = "cpu",
     ) -> None:
@@ -101,6 +106,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         self.task = task
         self.num_paths = num_paths
         self.include_penalty = include_penalty
+        self.reward_width = reward_width
         self.resample_on_reset = resample_on_reset
         self._make_specs(world_model.dtype)
         if world_model.mode == "sample" and world_model.num_paths != num_paths:
@@ -129,6 +135,20 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         self.done_spec = Composite(done=flag, terminated=flag.clone(), shape=(P,), **kw)
 
     @property
+    def reward_width(self) -> float | None:
+        """The width the reward is scored with; ``None`` is the task's."""
+        return self._reward_width
+
+    @reward_width.setter
+    def reward_width(self, width: float | None) -> None:
+        if width is not None and not (isinstance(width, (int, float)) and 0 < width < math.inf):
+            raise ValueError(
+                f"PathwiseModelEnv: reward_width must be a positive number or None (the "
+                f"task's, {self.task.reward_width}), got {width!r}."
+            )
+        self._reward_width = None if width is None else float(width)
+
+    @property
     def dtype(self) -> torch.dtype:
         """The pipeline dtype (the world model's)."""
         return self.world_model.dtype
@@ -147,10 +167,20 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         finally:
             self.include_penalty = previous
 
+    @contextmanager
+    def widened(self, width: float | None) -> Iterator[PathwiseModelEnv]:
+        """Context manager: sets :attr:`reward_width`, restores the previous value on exit."""
+        previous = self.reward_width
+        self.reward_width = width
+        try:
+            yield self
+        finally:
+            self.reward_width = previous
+
     def _reward(self, next_obs: torch.Tensor) -> torch.Tensor:
         if self.include_penalty:
-            return self.task.total_reward(next_obs)
-        return self.task.reward(next_obs)
+            return self.task.total_reward(next_obs, width=self.reward_width)
+        return self.task.reward(next_obs, width=self.reward_width)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         wm = self.world_model

@@ -102,18 +102,26 @@ class Task:
             )
 
     # -- the three state functions -------------------------------------------------
-    def reward(self, obs: Tensor) -> Tensor:
-        """Task reward ``r(x)`` in ``(0, 1]``, shape ``(*batch, 1)``."""
+    def reward(self, obs: Tensor, *, width: float | None = None) -> Tensor:
+        """Task reward ``r(x)`` in ``(0, 1]``, shape ``(*batch, 1)``.
+
+        Args:
+            obs: states, ``(*batch, D)``.
+            width: the saturating width to score with (default: :attr:`reward_width`, the
+                paper's); a wider one is a smoother surrogate with the same maximiser
+                (see :class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
+        """
         d = self.target_distance(obs)
-        return torch.exp(-0.5 * (d / self.reward_width) ** 2)
+        return torch.exp(-0.5 * (d / (self.reward_width if width is None else width)) ** 2)
 
     def penalty(self, obs: Tensor) -> Tensor:
         """Safety penalty ``c(x) <= 0``, shape ``(*batch, 1)``."""
         return self.penalty_fn(obs)
 
-    def total_reward(self, obs: Tensor) -> Tensor:
-        """Penalised reward ``R(x) = r(x) + c(x)``, shape ``(*batch, 1)``."""
-        return self.reward(obs) + self.penalty(obs)
+    def total_reward(self, obs: Tensor, *, width: float | None = None) -> Tensor:
+        """Penalised reward ``R(x) = r(x) + c(x)``, shape ``(*batch, 1)`` (``width``: as
+        :meth:`reward`)."""
+        return self.reward(obs, width=width) + self.penalty(obs)
 
     def violation(self, obs: Tensor) -> Tensor:
         """Whether ``obs`` breaks the constraint, bool of shape ``(*batch, 1)``."""

@@ -32,6 +32,8 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "policy_lengthscale": 0.5,
         "init_weight_std": 0.0,
         "policy_steps": 250,
+        # the hanging pole earns exp(-8) per step at the paper's width: start wide
+        "reward_width_start": 1.0,
         "dtype": "float32",
     },
     "panda": {
@@ -86,6 +88,8 @@ class TrainConfig:
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
+    reward_width_start: float | None = None  #: imagined reward width at each update's start.
+    reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
     name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
@@ -158,6 +162,17 @@ class TrainConfig:
         if not _is_number(self.init_weight_std) or self.init_weight_std < 0:
             raise ValueError(
                 f"init_weight_std must be a number >= 0, got {self.init_weight_std!r}."
+            )
+        if self.reward_width_start is not None and not (
+            _is_number(self.reward_width_start) and self.reward_width_start > 0
+        ):
+            raise ValueError(
+                "reward_width_start must be a positive number or none, got "
+                f"{self.reward_width_start!r}."
+            )
+        if not _is_number(self.reward_width_steps) or not 0 <= self.reward_width_steps <= 1:
+            raise ValueError(
+                f"reward_width_steps must be a number in [0, 1], got {self.reward_width_steps!r}."
             )
         if not _is_number(self.lr_decay) or not 0 < self.lr_decay <= 1:
             raise ValueError(f"lr_decay must be a number in (0, 1], got {self.lr_decay!r}.")

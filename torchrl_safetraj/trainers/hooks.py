@@ -424,6 +424,56 @@ class LRDecay(TrainerHookBase):
         trainer.register_op("post_optim", self)
 
 
+class RewardWidthSchedule(TrainerHookBase):
+    """Graduated optimisation: the imagined reward starts wide and narrows to the task's.
+
+    At the paper's cart-pole width (0.25 m) the hanging pole earns ``exp(-8)`` per step and
+    its gradient is swamped by the bound penalty's, so Adam from the still policy waited
+    300-700 steps even on the true dynamics; from a wide reward (same maximiser, the tip on
+    the target) every one of 12 policies left the still start within 100-200 steps
+    (docs/notes/2026-12-17-reward-width.md). The width goes linearly from ``initial`` to the
+    task's over the first ``steps`` policy steps of every update, then stays at the task's,
+    so the last steps, and the ``expected_return`` they report, score the paper's objective.
+    Only the reward changes: the penalty and the rejection of violating trajectories do not.
+
+    :meth:`reset` starts the schedule (called before every update); the hook runs after
+    every policy step (``post_optim``).
+
+    Args:
+        model_env: the :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv` (its
+            ``reward_width`` is set).
+
+    Keyword Args:
+        initial: the width of the first step, ``> 0``.
+        steps: policy steps from ``initial`` to the task's width (``0``: no schedule).
+    """
+
+    def __init__(self, model_env, *, initial: float, steps: int) -> None:
+        self.env = model_env
+        self.initial = float(initial)
+        self.final = float(model_env.task.reward_width)
+        self.steps = steps
+        self.step = 0
+
+    def _apply(self) -> None:
+        if self.step >= self.steps:
+            self.env.reward_width = None  # the task's own, exactly
+            return
+        frac = self.step / self.steps
+        self.env.reward_width = self.initial + frac * (self.final - self.initial)
+
+    def reset(self) -> None:
+        self.step = 0
+        self._apply()
+
+    def __call__(self) -> None:
+        self.step += 1
+        self._apply()
+
+    def register(self, trainer: Trainer, name: str = "reward_width") -> None:
+        trainer.register_op("post_optim", self)
+
+
 class EpisodeLog(TrainerHookBase):
     """Scores each real episode and hands its metrics row to ``write``.
 
@@ -521,6 +571,7 @@ __all__ = [
     "ModelRefit",
     "PolicyEvaluation",
     "PolicyStepper",
+    "RewardWidthSchedule",
     "RunState",
     "UpdateStats",
     "WarmupPolicy",

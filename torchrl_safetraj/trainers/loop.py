@@ -53,6 +53,7 @@ from torchrl_safetraj.trainers.hooks import (
     ModelRefit,
     PolicyEvaluation,
     PolicyStepper,
+    RewardWidthSchedule,
     RunState,
     UpdateStats,
     WarmupPolicy,
@@ -257,6 +258,14 @@ class Run:
         )
         self.refit.register(trainer)
         self.lr_decay.register(trainer)
+        self.reward_width = None
+        if config.reward_width_start is not None:
+            self.reward_width = RewardWidthSchedule(
+                exp.model_env.base_env,
+                initial=config.reward_width_start,
+                steps=round(config.reward_width_steps * config.policy_steps),
+            )
+            self.reward_width.register(trainer)
         UpdateWeights(exp.collector, update_weights_interval=1).register(trainer)
         PolicyEvaluation(
             state=state, refit=self.refit, stats=stats, evaluate=self._evaluate
@@ -279,6 +288,8 @@ class Run:
 
     def _on_update_start(self, gp_fit_s: float) -> None:
         self.lr_decay.reset()
+        if self.reward_width is not None:
+            self.reward_width.reset()
         if self.progress is not None:
             self.progress.start_update(gp_fit_s)
 
