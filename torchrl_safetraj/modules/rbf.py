@@ -157,7 +157,7 @@ class RBFPolicy(nn.Module):
         the hanging state, where a length-scale of 1 leaves the network nearly constant over
         a whole swing: on the true dynamics, 1600 Adam steps under rejection from there ended
         with every evaluation start out of bounds, while centres spread over a swing-up's
-        states reached a task return of 19 with none (docs/cartpole_study.md).
+        states reached a task return of 19 with none (docs/notes/2026-12-cartpole-study.md).
 
         Args:
             task: the task (its ``features``, ``action_low`` / ``action_high``, ``init_mean``

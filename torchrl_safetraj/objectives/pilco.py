@@ -86,7 +86,7 @@ class PILCOLoss(LossModule):
     and the gradient there points outwards: on the true cart-pole dynamics, 2000 Adam steps
     of the full-length penalty objective left all 20 evaluation starts out of bounds, and
     1000 steps of the ended one reached a task return of 13 with 1 of 20
-    (docs/cartpole_study.md).
+    (docs/notes/2026-12-cartpole-study.md).
     The real episode ends at the first violation (Sec. IV-B), so the ended return is also
     the one the real system pays.
 

@@ -28,7 +28,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "num_paths": 30,
         "num_centers": 50,
         # spread centres (Task.operating_std) need a shorter length-scale for the sharp
-        # control near upright, and a still start the model does not reject (docs/cartpole_study.md)
+        # control near upright, and a still start the model does not reject (docs/notes/2026-12-cartpole-study.md)
         "policy_lengthscale": 0.5,
         "init_weight_std": 0.0,
         "policy_steps": 250,
