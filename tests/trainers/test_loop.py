@@ -141,3 +141,22 @@ def test_cartpole_defaults_swing_up_within_8_episodes_and_10_minutes(tmp_path, s
     successes = [r["episode"] for r in rows if r["phase"] == "policy" and r["success"]]
     assert successes and successes[0] < 8, f"no success in 8 episodes: {rows}"
     assert rows[-1]["wall_time_s"] <= 600
+
+
+def test_reward_width_schedule_runs_every_update_and_ends_at_the_tasks_width(tmp_path):
+    config = tiny_config(tmp_path, episodes=1, reward_width_start=1.0, reward_width_steps=0.5)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    schedule, env = session.reward_width, session.exp.model_env.base_env
+    assert (schedule.initial, schedule.steps) == (1.0, 2)  # half of K = 3, rounded
+    widths = []
+    session.trainer.register_op("post_optim", lambda: widths.append(env.reward_width))
+    session.train()
+    # hooks run in order: the schedule's own post_optim step first, then the recorder
+    assert widths == [pytest.approx(0.625), None, None]
+
+
+def test_no_reward_width_schedule_by_default(tmp_path):
+    config = tiny_config(tmp_path)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    assert session.reward_width is None
+    assert session.exp.model_env.base_env.reward_width is None

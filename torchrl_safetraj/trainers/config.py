@@ -32,8 +32,6 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "policy_lengthscale": 0.5,
         "init_weight_std": 0.0,
         "policy_steps": 250,
-        # the hanging pole earns exp(-8) per step at the paper's width: start wide
-        "reward_width_start": 1.0,
         "dtype": "float32",
     },
     "panda": {
