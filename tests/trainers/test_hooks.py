@@ -152,6 +152,43 @@ class _ThresholdTrainer:
         )
 
 
+class _FractionTrainer(_ThresholdTrainer):
+    """TEST MOCK: as :class:`_ThresholdTrainer`, but the kept fraction falls gradually:
+    ``1 - param`` of 10 imagined trajectories are kept while the parameter is below 1."""
+
+    def compute_loss(self, _batch):
+        kept = max(0.0, 1.0 - float(self.param.detach()))
+        return TensorDict(
+            loss_objective=-self.param.sum(),
+            expected_return=torch.tensor(1.0),
+            frac_rejected=torch.tensor(1.0 - kept),
+            resample_attempts=torch.tensor(0.0),
+            num_kept=torch.tensor(round(10 * kept, 6)),
+        )
+
+
+@pytest.mark.parametrize(
+    ("min_kept_fraction", "expected"),
+    [(0.0, [0.5, 0.9, 1.3, 0.9]), (0.5, [0.5, 0.9, 0.5, 0.9])],
+)
+def test_stepper_undoes_a_step_below_the_kept_fraction(min_kept_fraction, expected):
+    param = torch.nn.Parameter(torch.tensor([0.1]))
+    trainer = _FractionTrainer(param)
+    stepper = PolicyStepper(UpdateStats(), min_kept_fraction=min_kept_fraction)
+    values = []
+    for _ in range(4):
+        stepper.step(trainer, TensorDict())
+        values.append(float(param.detach()))
+    # kept 0.9 at 0.1 -> 0.5 (kept 0.5) -> 0.9 (kept 0.1): below 0.5, back to 0.5; with no
+    # threshold 0.9 counts, and 1.3 (kept 0) goes back to 0.9
+    assert values == pytest.approx(expected, abs=1e-5)
+
+
+def test_stepper_rejects_a_bad_min_kept_fraction():
+    with pytest.raises(ValueError, match=r"min_kept_fraction must be in \[0, 1\), got 1.0"):
+        PolicyStepper(UpdateStats(), min_kept_fraction=1.0)
+
+
 def test_stepper_undoes_a_step_into_the_all_rejected_region():
     param = torch.nn.Parameter(torch.tensor([0.5]))
     trainer = _ThresholdTrainer(param)

@@ -75,6 +75,7 @@ class TrainConfig:
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
+    min_kept_fraction: float = 0.0  #: undo policy steps whose rollout keeps fewer trajectories.
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: M inducing points for a sparse GP (None: exact GP).
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
@@ -171,6 +172,10 @@ class TrainConfig:
         if not _is_number(self.reward_width_steps) or not 0 <= self.reward_width_steps <= 1:
             raise ValueError(
                 f"reward_width_steps must be a number in [0, 1], got {self.reward_width_steps!r}."
+            )
+        if not _is_number(self.min_kept_fraction) or not 0 <= self.min_kept_fraction < 1:
+            raise ValueError(
+                f"min_kept_fraction must be a number in [0, 1), got {self.min_kept_fraction!r}."
             )
         if not _is_number(self.lr_decay) or not 0 < self.lr_decay <= 1:
             raise ValueError(f"lr_decay must be a number in (0, 1], got {self.lr_decay!r}.")

@@ -352,19 +352,37 @@ class PolicyStepper(DefaultOptimizationStepper):
     there with fresh samples. The first step of an update (``stats.steps == 0``) forgets the
     previous update's parameters.
 
+    With ``min_kept_fraction > 0`` the same rule also undoes a step whose rollout keeps fewer
+    than that fraction of its imagined trajectories. The estimator is blind to how many it
+    drops, so a policy that the model predicts to violate from most starts can still score
+    high on the few lucky draws it keeps; on the cart-pole such policies broke the bound in
+    the real episode that followed (docs/notes/2026-12-17-reward-width.md). The threshold is a
+    chance constraint on the model's predicted violation rate; it changes which parameters
+    are kept, never which trajectories the estimate averages.
+
     Args:
         stats: where each step's outputs go.
         on_step: called with each step's detached outputs (progress display).
+
+    Keyword Args:
+        min_kept_fraction: in ``[0, 1)``; ``0`` (default) undoes only steps that keep nothing.
     """
 
     def __init__(
         self,
         stats: UpdateStats,
         on_step: Callable[[TensorDictBase], None] | None = None,
+        *,
+        min_kept_fraction: float = 0.0,
     ) -> None:
         super().__init__(loss_components=["loss_objective"])
+        if not 0.0 <= min_kept_fraction < 1.0:
+            raise ValueError(
+                f"PolicyStepper: min_kept_fraction must be in [0, 1), got {min_kept_fraction!r}."
+            )
         self.stats = stats
         self.on_step = on_step
+        self.min_kept_fraction = min_kept_fraction
         self._last_kept: list[torch.Tensor] | None = None
 
     def _compute_and_clip_grad_norm(
@@ -386,7 +404,8 @@ class PolicyStepper(DefaultOptimizationStepper):
             self._last_kept = None
         evaluated = [p.detach().clone() for p in params]
         out = super().step(trainer, sub_batch)
-        if float(out["num_kept"]) > 0:
+        kept_fraction = 1.0 - float(out["frac_rejected"])  # of the last (re-drawn) rollout
+        if float(out["num_kept"]) > 0 and kept_fraction >= self.min_kept_fraction:
             self._last_kept = evaluated
         elif self._last_kept is not None:
             with torch.no_grad():

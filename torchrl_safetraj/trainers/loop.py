@@ -220,7 +220,9 @@ class Run:
             optim_steps_per_batch=config.policy_steps,
             loss_module=exp.loss,
             optimizer=exp.optimizer,
-            optimization_stepper=PolicyStepper(stats, on_step=self._on_policy_step),
+            optimization_stepper=PolicyStepper(
+                stats, on_step=self._on_policy_step, min_kept_fraction=config.min_kept_fraction
+            ),
             replay_buffer=exp.replay_buffer,
             logger=self.logger,
             clip_grad_norm=True,
