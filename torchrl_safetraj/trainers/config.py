@@ -75,7 +75,7 @@ class TrainConfig:
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
-    min_kept_fraction: float = 0.0  #: undo policy steps whose rollout keeps fewer trajectories.
+    min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: M inducing points for a sparse GP (None: exact GP).
     gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
