@@ -131,6 +131,36 @@ def test_fixed_paths_when_not_resampling(make_linear_gp, box_task):
     assert gp.draws == 1
 
 
+def test_pool_resets_pick_distinct_functions_without_redrawing(make_linear_gp, box_task):
+    Q = 8
+    offsets = torch.zeros(Q, 2, dtype=torch.float64)
+    offsets[:, 0] = 0.01 * torch.arange(Q, dtype=torch.float64)  # path q drifts x by q/100
+    gp = make_linear_gp([offsets], dynamics=False)
+    env = PathwiseModelEnv(
+        GPWorldModel(gp), task=box_task, num_paths=P, pool_size=Q, resample_on_reset=False
+    )
+    assert gp.draws == 1 and env.state_spec["path_id"].space.n == Q
+    seen = set()
+    for _ in range(20):
+        start = env.reset(
+            TensorDict(observation=torch.zeros(P, 2, dtype=torch.float64), batch_size=[P])
+        )
+        ids = start["path_id"]
+        assert len(set(ids.tolist())) == P and bool(((ids >= 0) & (ids < Q)).all())
+        seen.update(ids.tolist())
+        traj = env.rollout(4, auto_reset=False, tensordict=start)
+        # each row follows the function of its id: x moves by id/100 per step
+        torch.testing.assert_close(traj["next", "observation"][:, -1, 0], 0.04 * ids.double())
+    assert gp.draws == 1 and seen == set(range(Q))
+
+
+def test_pool_smaller_than_batch_raises(make_linear_gp, box_task):
+    with pytest.raises(ValueError, match=r"pool_size must be an int >= num_paths \(3\), got 2"):
+        PathwiseModelEnv(
+            GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P, pool_size=2
+        )
+
+
 def test_partial_reset_keeps_paths(env):
     td = env.reset()
     draws = env.world_model.gp.draws

@@ -221,6 +221,26 @@ def test_resampling_finds_safe_paths(make_linear_gp, box_task):
     out["loss_objective"].backward()
 
 
+def test_all_rejected_with_a_pool_retries_other_functions_without_redrawing(
+    make_linear_gp, box_task
+):
+    pool = drift(0.6, -0.6, 0.6, 0.0)  # one safe function of four
+    gp = make_linear_gp([pool])
+    env = TransformedEnv(
+        PathwiseModelEnv(
+            GPWorldModel(gp), task=box_task, num_paths=1, pool_size=4, resample_on_reset=False
+        ),
+        SafetyRejection(box_task.violation),
+    )
+    loss = PILCOLoss(make_actor(), env, horizon=T, max_resample_attempts=50)
+    torch.manual_seed(0)
+    for _ in range(5):
+        out = loss()
+        assert float(out["num_kept"]) == 1.0  # only the safe function is ever averaged
+        torch.testing.assert_close(out["expected_return"], -out["loss_objective"].detach())
+    assert gp.draws == 1
+
+
 def test_set_keys_renames_the_violated_flag(make_linear_gp, box_task):
     gp = make_linear_gp([drift(0.0, 0.15)], dynamics=False)
     base = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)

@@ -50,13 +50,19 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             with the same maximiser (:class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
         resample_on_reset: draw fresh paths on every full reset (default). A partial reset
             (a ``"_reset"`` mask) never redraws: the other rows keep their function.
+        pool_size: ``Q >= P`` functions per draw (default ``P``). With ``Q > P`` every full
+            reset rolls out ``P`` distinct functions of the pool chosen at random, so with
+            ``resample_on_reset=False`` the policy steps between two :meth:`resample` calls
+            see fresh minibatches of one fixed pool (common random numbers) without paying
+            for a draw each: at ``P = 100`` a per-path-basis draw costs about as much as the
+            rollout it serves (docs/benchmarks.md).
         device: the env's device.
 
     Beside TorchRL's ``ImaginedEnv`` (moment matching, reward always 0), this env rolls out
     sampled functions and scores them with the task.
 
     State and observation keys: ``"observation"`` ``(P, D)`` and ``"path_id"`` ``(P,)``
-    int64 (both in the state spec too, so ``TransformedEnv.reset(td)`` forwards a caller's
+    int64 in ``[0, Q)`` (both in the state spec too, so ``TransformedEnv.reset(td)`` forwards a caller's
     start states). The reward ``(P, 1)`` is that of the *next* state.
 
     Examples:
@@ -88,11 +94,18 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         include_penalty: bool = True,
         reward_width: float | None = None,
         resample_on_reset: bool = True,
+        pool_size: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
         if not isinstance(num_paths, int) or num_paths < 1:
             raise ValueError(
                 f"PathwiseModelEnv: num_paths must be a positive int, got {num_paths!r}."
+            )
+        pool_size = num_paths if pool_size is None else pool_size
+        if isinstance(pool_size, bool) or not isinstance(pool_size, int) or pool_size < num_paths:
+            raise ValueError(
+                f"PathwiseModelEnv: pool_size must be an int >= num_paths ({num_paths}), got "
+                f"{pool_size!r}; it is the number of functions each draw holds."
             )
         gp = getattr(world_model, "gp", None)
         for name in ("obs_dim", "action_dim"):
@@ -105,19 +118,20 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         super().__init__(world_model, device=device, batch_size=torch.Size([num_paths]))
         self.task = task
         self.num_paths = num_paths
+        self.pool_size = pool_size
         self.include_penalty = include_penalty
         self.reward_width = reward_width
         self.resample_on_reset = resample_on_reset
         self._make_specs(world_model.dtype)
-        if world_model.mode == "sample" and world_model.num_paths != num_paths:
-            self.resample()  # a step before the first reset needs P paths already
+        if world_model.mode == "sample" and world_model.num_paths != pool_size:
+            self.resample()  # a step before the first reset needs the paths already
 
     def _make_specs(self, dtype: torch.dtype) -> None:
         P, D, U = self.num_paths, self.task.obs_dim, self.task.action_dim
         kw = {"device": self.device}
         state = Composite(
             observation=Unbounded((P, D), dtype=dtype, **kw),
-            path_id=Categorical(P, shape=(P,), dtype=torch.int64, **kw),
+            path_id=Categorical(self.pool_size, shape=(P,), dtype=torch.int64, **kw),
             shape=(P,),
             **kw,
         )
@@ -154,8 +168,8 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         return self.world_model.dtype
 
     def resample(self) -> None:
-        """Draws ``num_paths`` fresh function samples for the world model."""
-        self.world_model.resample(self.num_paths)
+        """Draws ``pool_size`` fresh function samples for the world model."""
+        self.world_model.resample(self.pool_size)
 
     @contextmanager
     def penalty(self, enabled: bool) -> Iterator[PathwiseModelEnv]:
@@ -211,10 +225,14 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         partial = tensordict is not None and "_reset" in tensordict.keys()
         if self.resample_on_reset and not partial:
             self.resample()
+        if self.pool_size == P:
+            path_id = torch.arange(P, device=self.device)
+        else:
+            path_id = torch.randperm(self.pool_size, device=self.device)[:P]
         done = torch.zeros(P, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=obs.to(device=self.device, dtype=self.dtype),
-            path_id=torch.arange(P, device=self.device),
+            path_id=path_id,
             done=done,
             terminated=done.clone(),
             batch_size=[P],

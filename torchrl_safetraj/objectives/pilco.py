@@ -13,7 +13,8 @@ termination (IV-B)     mode ``"penalty"``: a trajectory's return stops at its fi
                        violating state (that state's ``R`` counts), as the real episode
                        ends there
 rejection (IV-D)       ``K`` = trajectories that never violated (``"violated"`` at
-                       ``T``); all rejected: redraw paths and start states, at most
+                       ``T``); all rejected: redraw paths (or take other functions
+                       of the env's pool) and start states, at most
                        ``max_resample_attempts`` times, then skip the update
 =====================  ========================================================
 """
@@ -263,7 +264,8 @@ class PILCOLoss(LossModule):
                 if bool(kept.any()):
                     break
                 attempts += 1
-                if not base.resample_on_reset:
+                # a reset redraws the paths itself, or picks other functions of a pool
+                if not base.resample_on_reset and base.pool_size == base.num_paths:
                     base.resample()
                 rollout = self._rollout(self._start(None))
                 kept = self._kept(rollout)

@@ -73,6 +73,7 @@ class TrainConfig:
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
+    path_pool: int | None = None  #: Q >= P functions drawn once per update; each step uses P.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
     min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
@@ -154,6 +155,8 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
+        if self.path_pool is not None:
+            _integer("path_pool", self.path_pool, self.num_paths)
         for name in ("lr", "clip_norm", "policy_lengthscale"):
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:

@@ -117,7 +117,9 @@ def build(config: TrainConfig) -> Experiment:
             world_model,
             task=task,
             num_paths=config.num_paths,
-            resample_on_reset=not config.fixed_samples,
+            pool_size=config.path_pool,
+            # a pool is drawn once per update (ModelRefit), never per step
+            resample_on_reset=not (config.fixed_samples or config.path_pool),
         ),
         SafetyRejection(task.violation),  # flags only: the loss masks, never resets
     )
