@@ -19,6 +19,7 @@ from torchrl_safetraj.tasks import TASKS
 
 SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
+LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
 
 #: Per-task values of the fields whose default is ``None``.
@@ -96,6 +97,9 @@ class TrainConfig:
     wandb: str = "offline"  #: W&B mode: "offline", "online" or "disabled" (CSV logger).
     video: bool = True  #: record a GIF of an evaluation episode after every policy update.
     progress: bool = True  #: show progress bars over episodes and policy steps.
+    logger: str = "wandb"  #: "wandb" (in the --wandb mode), "tensorboard" or "csv".
+    threads: int | None = None  #: torch threads (default: all cores this process may use).
+    checkpoint_interval: float = 180.0  #: seconds between checkpoints inside a policy update.
 
     @property
     def experiment(self) -> str:
@@ -138,6 +142,7 @@ class TrainConfig:
     def _validate(self) -> None:
         _choice("safety", self.safety, SAFETY_MODES)
         _choice("wandb", self.wandb, WANDB_MODES)
+        _choice("logger", self.logger, LOGGERS)
         _choice("dtype", self.dtype, DTYPES)
         for name, minimum in (
             ("seed", 0),
@@ -155,6 +160,12 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
+        if self.threads is not None:
+            _integer("threads", self.threads, 1)
+        if not _is_number(self.checkpoint_interval) or self.checkpoint_interval < 0:
+            raise ValueError(
+                f"checkpoint_interval must be a number of seconds >= 0, got {self.checkpoint_interval!r}."
+            )
         if self.path_pool is not None:
             _integer("path_pool", self.path_pool, self.num_paths)
         for name in ("lr", "clip_norm", "policy_lengthscale"):
@@ -238,4 +249,12 @@ def _integer(name: str, value: Any, minimum: int) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
 
 
-__all__ = ["DTYPES", "SAFETY_MODES", "TASK_DEFAULTS", "TrainConfig", "WANDB_MODES", "field_docs"]
+__all__ = [
+    "DTYPES",
+    "LOGGERS",
+    "SAFETY_MODES",
+    "TASK_DEFAULTS",
+    "TrainConfig",
+    "WANDB_MODES",
+    "field_docs",
+]
