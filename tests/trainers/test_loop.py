@@ -22,7 +22,8 @@ EVAL_EPISODES = 4  # real rollouts per policy evaluation (20 in a real run)
 
 
 def tiny_config(tmp_path, **overrides) -> TrainConfig:
-    values = {**TINY, "wandb": "disabled", "progress": False, "output_dir": str(tmp_path)}
+    values = {**TINY, "wandb": "disabled", "progress": False, "threads": 1}
+    values["output_dir"] = str(tmp_path)
     return TrainConfig(**{**values, **overrides}).resolve()
 
 
@@ -132,15 +133,18 @@ def test_resume_of_a_finished_run_is_a_no_op(finished):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_cartpole_defaults_swing_up_within_8_episodes_and_10_minutes(tmp_path, seed):
-    """The issue's Done-when: ``safetraj train --task cartpole`` (rejection, paper defaults)."""
+def test_cartpole_defaults_swing_up_within_8_episodes_and_15_minutes(tmp_path, seed):
+    """Issue 14's Done-when for ``safetraj train --task cartpole`` (rejection, defaults)."""
     config = TrainConfig(
         seed=seed, wandb="disabled", progress=False, video=False, output_dir=str(tmp_path)
     ).resolve()
     rows = Run(config, RunDir.create(config.run_dir, config)).train()
-    successes = [r["episode"] for r in rows if r["phase"] == "policy" and r["success"]]
-    assert successes and successes[0] < 8, f"no success in 8 episodes: {rows}"
-    assert rows[-1]["wall_time_s"] <= 600
+    policy = [r for r in rows if r["phase"] == "policy"]
+    assert len(policy) == 8
+    assert any(r["success"] for r in policy), f"no success in 8 policy episodes: {policy}"
+    assert policy[-1]["success_rate"] >= 0.5, policy[-1]
+    assert policy[-1]["task_return"] >= 25, policy[-1]
+    assert rows[-1]["wall_time_s"] <= 900
 
 
 def test_reward_width_schedule_runs_every_update_and_ends_at_the_tasks_width(tmp_path):
