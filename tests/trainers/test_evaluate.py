@@ -13,9 +13,11 @@ from tensordict import TensorDict
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import (
     EVAL_EPISODES,
+    caption_frames,
     episode_metrics,
     evaluate_policy,
     evaluation_metrics,
+    frame_captions,
     make_real_env,
     summarise,
     write_video,
@@ -168,3 +170,26 @@ def test_evaluation_metrics_are_the_rates_and_means_of_the_rollouts():
     assert still["violation_rate"] == sum(r["violation"] for r in results) / 3 < 1.0
     assert still["eval_final_distance"] > 0.5  # the pole never rose
     assert EVAL_EPISODES == 20
+
+
+def test_video_frames_are_captioned_with_step_return_and_violation(tmp_path):
+    env = make_real_env(get_task("cartpole"), render=True)
+    env.set_seed(0)
+    traj = env.rollout(3, lambda td: td.set("action", torch.zeros(1)))
+    raw = torch.cat([traj["pixels"][:1], traj["next", "pixels"]]).numpy()
+    frames = write_video(tmp_path / "v.gif", traj, fps=12.5)
+    returns = [0.0, *torch.cumsum(traj["next", "reward"].reshape(-1).double(), 0).tolist()]
+    assert frame_captions(traj) == [
+        f"step {t}  return {r:.2f}  violation no" for t, r in enumerate(returns)
+    ]
+    changed = (frames != raw).any(-1)  # (T + 1, H, W)
+    assert changed.any(axis=(1, 2)).all()  # every frame has its caption
+    assert not changed[:, 20:, :].any() and not changed[:, :, 250:].any()  # a box at top left
+    assert (frames[0, :20] != frames[1, :20]).any()  # "step 0" and "step 1" differ
+    assert len(imageio.mimread(tmp_path / "v.gif")) == 4
+
+
+def test_caption_frames_needs_one_caption_per_frame():
+    frames = torch.zeros(2, 30, 40, 3, dtype=torch.uint8).numpy()
+    with pytest.raises(ValueError, match=r"2 frames but 1 captions"):
+        caption_frames(frames, ["step 0"])

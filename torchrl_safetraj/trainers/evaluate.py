@@ -19,6 +19,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 import torch
+from PIL import Image, ImageDraw, ImageFont
 from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -129,19 +130,71 @@ def evaluate_policy(
 
 
 def write_video(path: str | Path, traj: TensorDictBase, *, fps: float) -> np.ndarray:
-    """Writes the frames ``pixels[0], next.pixels[0..T-1]`` of ``traj``; returns them.
+    """Writes the frames ``pixels[0], next.pixels[0..T-1]`` of ``traj``, each captioned
+    with :func:`frame_captions` (step, return so far, violation); returns them.
 
     Returns:
-        the frames, ``(T + 1, H, W, 3)`` uint8.
+        the captioned frames, ``(T + 1, H, W, 3)`` uint8.
     """
     frames = torch.cat([traj.get("pixels")[:1], traj.get(("next", "pixels"))], dim=0)
-    frames = frames.cpu().numpy()
+    frames = caption_frames(frames.cpu().numpy(), frame_captions(traj))
     path = Path(path)
     if path.suffix == ".gif":
         imageio.mimsave(path, list(frames), duration=1000.0 / fps, loop=0)
     else:
         imageio.mimsave(path, list(frames), fps=math.ceil(fps))
     return frames
+
+
+def frame_captions(traj: TensorDictBase) -> list[str]:
+    """The caption of each frame of a real episode: frame ``t`` shows the state after ``t``
+    steps, the return ``sum`` of the first ``t`` rewards and whether the constraint has been
+    violated by then.
+
+    Args:
+        traj: a trajectory of batch size ``[T]`` with ``("next", "reward")`` and
+            ``("next", "violated")``.
+
+    Returns:
+        ``T + 1`` strings.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> traj = TensorDict({("next", "reward"): torch.tensor([[0.5], [0.25]]),
+        ...                    ("next", "violated"): torch.tensor([[False], [True]])}, [2])
+        >>> frame_captions(traj)
+        ['step 0  return 0.00  violation no', 'step 1  return 0.50  violation no', 'step 2  return 0.75  violation YES']
+    """
+    returns = [0.0, *torch.cumsum(traj.get(("next", "reward")).reshape(-1).double(), 0).tolist()]
+    violated = [False, *traj.get(("next", "violated")).reshape(-1).tolist()]
+    return [
+        f"step {t}  return {ret:.2f}  violation {'YES' if bad else 'no'}"
+        for t, (ret, bad) in enumerate(zip(returns, violated, strict=True))
+    ]
+
+
+def caption_frames(frames: np.ndarray, captions: list[str]) -> np.ndarray:
+    """Draws each caption in a white box at the top left of its frame.
+
+    Args:
+        frames: ``(N, H, W, 3)`` uint8.
+        captions: ``N`` strings.
+
+    Returns:
+        new ``(N, H, W, 3)`` uint8 frames; only the caption box differs from ``frames``.
+    """
+    if len(captions) != len(frames):
+        raise ValueError(f"caption_frames: {len(frames)} frames but {len(captions)} captions.")
+    font = ImageFont.load_default()
+    out = []
+    for frame, caption in zip(frames, captions, strict=True):
+        image = Image.fromarray(frame)
+        draw = ImageDraw.Draw(image)
+        left, top, right, bottom = draw.textbbox((4, 4), caption, font=font)
+        draw.rectangle((left - 2, top - 2, right + 2, bottom + 2), fill=(255, 255, 255))
+        draw.text((4, 4), caption, fill=(0, 0, 0), font=font)
+        out.append(np.asarray(image))
+    return np.stack(out)
 
 
 def summarise(results: list[dict[str, float]]) -> dict[str, float]:
@@ -213,9 +266,11 @@ def evaluation_metrics(
 __all__ = [
     "ENV_IDS",
     "EVAL_EPISODES",
+    "caption_frames",
     "episode_metrics",
     "evaluation_metrics",
     "evaluate_policy",
+    "frame_captions",
     "make_real_env",
     "summarise",
     "write_video",
