@@ -2,11 +2,14 @@
 
 (a) the cumulative reward ``sum_t R(x_t)`` of each real episode: per experiment, the mean
 over its runs (seeds) and a band of one standard deviation (and the min-max range, lighter);
-(b) the number of constraint-violating trajectories per episode, summed over the runs;
+(b) the number of constraint-violating trajectories per episode, summed over the runs: one
+bar per experiment, side by side;
 (c) the ``success_rate`` and ``violation_rate`` of the policy each episode ran, on its
 evaluation rollouts, mean over the runs (random episodes have none).
 Runs are grouped by experiment name (``<task>-<safety>`` by default), so
-``safetraj plot runs/*`` compares the safety modes like the paper does.
+``safetraj plot runs/*`` (or a ``safetraj sweep`` folder) compares the safety modes like the
+paper does. Episode ticks are integers; a series of one episode is drawn as a marker (with
+its spread as an error bar).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from torchrl_safetraj.trainers.run_dir import RunDir  # noqa: E402
 
@@ -62,17 +66,25 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
         names = ", ".join(str(run.path) for run in runs)
         raise ValueError(f"no finished episode to plot in {names}; metrics.csv is empty.")
     fig, (ax_ret, ax_vio, ax_rate) = plt.subplots(1, 3, figsize=(16, 4))
-    for color, (name, members) in zip(plt.cm.tab10.colors, sorted(groups.items()), strict=False):
+    bar_width = 0.8 / len(groups)
+    shown: set[int] = set()  # every episode index drawn
+    for index, (color, (name, members)) in enumerate(
+        zip(plt.cm.tab10.colors, sorted(groups.items()), strict=False)
+    ):
         episodes, returns = episode_table(members, "return")
-        mean, std = np.nanmean(returns, 0), np.nanstd(returns, 0)
+        shown.update(episodes.tolist())
+        mean, std = _mean_over_runs(returns), np.nanstd(returns, 0)
         label = f"{name} ({len(members)} run{'s' * (len(members) > 1)})"
         ax_ret.plot(episodes, mean, color=color, marker="o", ms=3, label=label)
-        if len(members) > 1:
+        if len(members) > 1 and len(episodes) == 1:  # no band to draw: an error bar
+            ax_ret.errorbar(episodes, mean, yerr=std, color=color, capsize=4)
+        elif len(members) > 1:
             ax_ret.fill_between(episodes, mean - std, mean + std, color=color, alpha=0.25)
             low, high = np.nanmin(returns, 0), np.nanmax(returns, 0)
             ax_ret.fill_between(episodes, low, high, color=color, alpha=0.1)
         _, violations = episode_table(members, "violation")
-        ax_vio.step(episodes, np.nansum(violations, 0), where="mid", color=color, label=name)
+        offset = (index - (len(groups) - 1) / 2) * bar_width
+        ax_vio.bar(episodes + offset, np.nansum(violations, 0), bar_width, color=color, label=name)
         for column, style in (("success_rate", "-"), ("violation_rate", "--")):
             _, rates = episode_table(members, column)
             rate = _mean_over_runs(rates)
@@ -86,7 +98,7 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     ax_vio.set(
         xlabel="episode (negative: random)",
         ylabel="violating trajectories",
-        title="(b) constraint violations, summed over runs",
+        title="(b) constraint-violating trajectories, summed over runs",
     )
     ax_rate.set(
         xlabel="episode (negative: random)",
@@ -94,8 +106,10 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
         ylim=(-0.05, 1.05),
         title="(c) success and violation rate of each policy",
     )
-    ax_vio.yaxis.get_major_locator().set_params(integer=True)
+    ax_vio.yaxis.set_major_locator(MaxNLocator(integer=True))
     for ax in (ax_ret, ax_vio, ax_rate):
+        ax.set_xlim(min(shown) - 0.6, max(shown) + 0.6)  # whole episodes, even just one
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
