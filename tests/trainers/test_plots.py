@@ -85,3 +85,48 @@ def test_plot_runs_refuses_runs_without_episodes(tmp_path):
     with pytest.raises(ValueError, match="no finished episode to plot"):
         plot_runs([empty], tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+def drawn_figure(runs, path, monkeypatch):
+    """The figure :func:`plot_runs` drew (``plt.close`` patched to keep it)."""
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)
+    plot_runs(runs, path)
+    (figure,) = figures
+    return figure
+
+
+def test_violations_are_one_bar_per_experiment_summed_over_its_runs(tmp_path, monkeypatch):
+    runs = [
+        make_run(tmp_path / "r0", [0.0, 1.0, 2.0], [1, 1, 0]),
+        make_run(tmp_path / "r1", [0.0, 1.0, 2.0], [1, 0, 0], seed=1),
+        make_run(tmp_path / "n0", [0.0, 1.0], [1, 1], safety="none"),
+    ]
+    figure = drawn_figure(runs, tmp_path / "panels.png", monkeypatch)
+    bars = {}
+    for patch in figure.axes[1].patches:
+        bars.setdefault(patch.get_facecolor(), []).append(
+            (patch.get_x() + patch.get_width() / 2, patch.get_height())
+        )
+    # sorted experiment names: cartpole-none left of the episode, cartpole-rejection right
+    none, rejection = sorted(bars.values(), key=lambda b: b[0][0])
+    np.testing.assert_allclose(none, [(-1.2, 1), (-0.2, 1)])
+    np.testing.assert_allclose(rejection, [(-0.8, 2), (0.2, 1), (1.2, 0)])
+
+
+def test_a_single_episode_is_drawn_with_integer_ticks(tmp_path, monkeypatch):
+    runs = [
+        make_run(tmp_path / "a", [0.1], [1]),
+        make_run(tmp_path / "b", [0.3], [0], seed=1),
+    ]
+    figure = drawn_figure(runs, tmp_path / "one.png", monkeypatch)
+    ax_ret, ax_vio, ax_rate = figure.axes
+    mean = ax_ret.get_lines()[0]  # then the error bar's caps
+    assert mean.get_marker() == "o"
+    np.testing.assert_allclose(mean.get_xydata(), [[-1.0, 0.2]])
+    np.testing.assert_allclose(ax_ret.collections[0].get_segments()[0], [[-1, 0.1], [-1, 0.3]])
+    assert [patch.get_height() for patch in ax_vio.patches] == [1.0]
+    for ax in (ax_ret, ax_vio, ax_rate):
+        low, high = ax.get_xlim()
+        ticks = [tick for tick in ax.get_xticks() if low <= tick <= high]
+        assert ticks == [-1.0]
