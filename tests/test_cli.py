@@ -1,12 +1,16 @@
-"""The ``safetraj`` command: tiny end-to-end runs, kill-and-resume, evaluate, plot, bad input."""
+"""The ``safetraj`` command: tiny end-to-end runs, kill-and-resume, a second writer, extending
+a run, evaluate, plot, bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -15,9 +19,10 @@ import yaml
 from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_safetraj.cli import main, make_parser
+import torchrl_safetraj.trainers.loop as loop
+from torchrl_safetraj.cli import main, make_parser, prepare_train
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 TINY = [
     "--policy-steps", "2",
@@ -26,6 +31,7 @@ TINY = [
     "--num-centers", "5",
     "--gp-max-iter", "20",
     "--no-progress",
+    "--threads", "1",
 ]  # fmt: skip
 
 
@@ -43,7 +49,10 @@ def safetraj(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 
 def checkpointed_buffer(run: RunDir, size: int) -> TensorDictReplayBuffer:
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(size))
-    Checkpoint(replay_buffer=buffer).load(run.checkpoint_path, components=["replay_buffer"])
+    with warnings.catch_warnings():  # a kill during a rotation leaves checkpoint.prev
+        warnings.simplefilter("ignore", RuntimeWarning)
+        path = run.latest_checkpoint()
+    Checkpoint(replay_buffer=buffer).load(path, components=["replay_buffer"])
     return buffer
 
 
@@ -56,6 +65,15 @@ def tiny_run(tmp_path_factory) -> RunDir:
     path = out / "cartpole-rejection-seed0"
     assert f"run folder: {path}" in result.stdout
     assert "done: 2 policy episodes" in result.stdout
+    # --no-progress (and a pipe for stdout): one plain line per episode, no bars
+    lines = [line for line in result.stdout.splitlines() if line.startswith("episode ")]
+    assert [line.split(":")[0] for line in lines] == [
+        "episode -1 (random)",
+        "episode 0 (policy)",
+        "episode 1 (policy)",
+    ]
+    assert lines[1].endswith(" s") and "rejected " in lines[1] and "GP fit " in lines[1]
+    assert "\r" not in result.stdout and "\r" not in result.stderr
     return RunDir(path)
 
 
@@ -147,6 +165,8 @@ def assert_one_line_error(capsys, argv, message: str) -> str:
         (["--episodes", "-3"], "episodes must be an integer >= 1, got -3"),
         (["--episodes", "three"], "argument --episodes: invalid int value: 'three'"),
         (["--lr", "0"], "lr must be a positive number, got 0.0"),
+        (["--logger", "mlflow"], "unknown logger 'mlflow'; choose one of: wandb, tensorboard"),
+        (["--threads", "0"], "threads must be an integer >= 1, got 0"),
         (["--bogus"], "unrecognized arguments: --bogus"),
     ],
 )
@@ -218,8 +238,6 @@ def test_config_file_and_option_precedence(tmp_path):
     args = make_parser().parse_args(
         ["train", "--config", str(config_file), "--seed", "6", "--output-dir", str(tmp_path)]
     )
-    from torchrl_safetraj.cli import prepare_train
-
     config, run, resume = prepare_train(args)
     assert (config.num_paths, config.seed, resume) == (7, 6, False)
     assert run.read_config() == config == TrainConfig.from_dict(config.to_dict()).resolve()
@@ -232,3 +250,95 @@ def test_help_lists_every_option(capsys):
     text = capsys.readouterr().out
     for name in TrainConfig.__dataclass_fields__:
         assert "--" + name.replace("_", "-") in text
+
+
+def test_help_gives_each_default_once():
+    commands = next(a for a in make_parser()._actions if a.dest == "command")
+    train = commands.choices["train"]
+    helps = {action.dest: action.help for action in train._actions}
+    assert all((text or "").count("(default:") <= 1 for text in helps.values()), helps
+    assert helps["horizon"].endswith("(default: the task's horizon)")
+    assert helps["threads"].endswith("(default: all cores this process may use)")
+    assert helps["logger"].endswith("one of wandb, tensorboard, csv (default: 'wandb')")
+
+
+# -- the run folder's writer, resume and extension ---------------------------------------
+HOLD_LOCK = """
+import sys, time
+from torchrl_safetraj.trainers.run_dir import RunDir
+run = RunDir(sys.argv[1])
+run.lock()
+print("locked", flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_second_writer_is_refused_in_one_line_naming_the_first(capsys, tiny_run):
+    before = {p: p.read_bytes() for p in tiny_run.path.rglob("*") if p.is_file()}
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(tiny_run.path)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        assert_one_line_error(
+            capsys,
+            ["train", "--resume", str(tiny_run.path), "--episodes", "3"],
+            f"is being written by another process (PID {holder.pid})",
+        )
+    finally:
+        holder.kill()
+        holder.wait()
+    after = {
+        p: p.read_bytes() for p in tiny_run.path.rglob("*") if p.is_file() and p.name != ".lock"
+    }
+    assert after == {p: b for p, b in before.items() if p.name != ".lock"}
+
+
+def test_resuming_a_finished_run_says_nothing_is_left(capsys, tiny_run):
+    before = tiny_run.config_path.read_bytes(), tiny_run.metrics_path.read_bytes()
+    assert main(["train", "--resume", str(tiny_run.path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{tiny_run.path}: nothing left to do, all 1 random and 2 policy")
+    assert f"--resume {tiny_run.path} --episodes N (N > 2)" in out
+    assert (tiny_run.config_path.read_bytes(), tiny_run.metrics_path.read_bytes()) == before
+
+
+def test_resume_with_more_episodes_saves_the_new_count(tmp_path, tiny_run):
+    copy = RunDir(shutil.copytree(tiny_run.path, tmp_path / "copy"))
+    args = ["train", "--resume", str(copy.path), "--episodes", "4", "--threads", "1"]
+    config, run, resume = prepare_train(make_parser().parse_args(args))
+    run.unlock()
+    assert resume and (config.episodes, config.threads) == (4, 1)
+    assert copy.read_config() == config
+    assert dataclasses.replace(config, episodes=2) == tiny_run.read_config()
+
+
+def test_resume_with_fewer_episodes_than_done_is_refused(capsys, tiny_run):
+    before = tiny_run.config_path.read_bytes()
+    assert_one_line_error(
+        capsys,
+        ["train", "--resume", str(tiny_run.path), "--episodes", "1"],
+        "has already run 2 policy episodes; --episodes must be at least 2",
+    )
+    assert tiny_run.config_path.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("stop", "code", "message"),
+    [
+        (KeyboardInterrupt(), 130, "safetraj: interrupted; continue with safetraj train --resume "),
+        (RunError("the disk is full"), 1, "safetraj: error: the disk is full"),
+    ],
+)
+def test_a_stopped_run_ends_with_one_line(capsys, tmp_path, monkeypatch, stop, code, message):
+    def stopped(self):  # TEST MOCK: training stops at once (Ctrl-C, or a full disk)
+        self.run.unlock()
+        raise stop
+
+    monkeypatch.setattr(loop.Run, "train", stopped)
+    argv = ["train", "--output-dir", str(tmp_path), "--wandb", "disabled", *TINY]
+    assert main(argv) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message), err
+    if code == 130:  # the real folder, not a placeholder
+        assert err[0].endswith(str(tmp_path / "cartpole-rejection-seed0"))

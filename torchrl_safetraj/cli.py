@@ -1,8 +1,13 @@
-"""The ``safetraj`` command: ``train``, ``evaluate`` and ``plot``.
+"""The ``safetraj`` command: ``train``, ``evaluate``, ``plot`` and ``sweep``.
 
 Bad input (an unknown name, a bad number, a missing or foreign run folder, an unwritable
-output directory, a broken config file) is reported as one line on stderr with exit code 2,
-before anything is created or overwritten.
+output directory, a broken config file, a run folder another process is writing) is reported
+as one line on stderr with exit code 2, before anything is created or overwritten. A run
+stopped by a condition the user can act on (:class:`~.trainers.run_dir.RunError`: a full
+disk, an episode the env broke) ends with one line and exit code 1.
+
+:data:`COMMANDS` maps each subcommand to the function that adds its parser and the function
+that validates its arguments and returns its ``execute``: a new subcommand is one entry.
 """
 
 from __future__ import annotations
@@ -11,24 +16,36 @@ import argparse
 import dataclasses
 import logging
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import yaml
 
+from torchrl_safetraj.trainers import sweep
 from torchrl_safetraj.trainers.config import (
     DTYPES,
+    LOGGERS,
     SAFETY_MODES,
     TASK_DEFAULTS,
     WANDB_MODES,
     TrainConfig,
     field_docs,
 )
-from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
-#: options that may change when a run is resumed (all others must match the saved run).
-RESUMABLE = ("wandb", "video", "progress")
-_CHOICES = {"safety": SAFETY_MODES, "wandb": WANDB_MODES, "dtype": DTYPES}
+#: options that may change when a run is resumed (all others must match the saved run);
+#: a larger ``episodes`` extends it.
+RESUMABLE = (
+    "episodes",
+    "wandb",
+    "logger",
+    "video",
+    "progress",
+    "threads",
+    "checkpoint_interval",
+)
+_CHOICES = {"safety": SAFETY_MODES, "wandb": WANDB_MODES, "logger": LOGGERS, "dtype": DTYPES}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -68,7 +85,9 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         elif default is None:
             shown = "none"
         choices = f"; one of {', '.join(_CHOICES[field.name])}" if field.name in _CHOICES else ""
-        help_text = f"{docs[field.name].rstrip('.')}{choices} (default: {shown})"
+        help_text = f"{docs[field.name].rstrip('.')}{choices}"
+        if "(default:" not in help_text:  # a field's doc may say its default itself
+            help_text += f" (default: {shown})"
         if field.type == "bool":
             parser.add_argument(
                 flag,
@@ -89,14 +108,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         )
 
 
-def make_parser() -> argparse.ArgumentParser:
-    """The ``safetraj`` argument parser (``--help`` lists every option)."""
-    parser = _Parser(
-        prog="safetraj",
-        description="Safe model-based policy search with pathwise GP samples, on TorchRL.",
-    )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_train(commands) -> None:
     train = commands.add_parser(
         "train",
         help="train a policy; writes a run folder",
@@ -115,11 +127,15 @@ def make_parser() -> argparse.ArgumentParser:
         "--resume",
         type=Path,
         metavar="RUN_DIR",
-        help="continue the run in RUN_DIR from its last checkpoint (options other than "
-        f"{', '.join('--' + name for name in RESUMABLE)} must match the saved run)",
+        help="continue the run in RUN_DIR from its newest checkpoint, or extend it with a "
+        "larger --episodes (options other than "
+        f"{', '.join('--' + name.replace('_', '-') for name in RESUMABLE)} must match the "
+        "saved run)",
     )
     _add_config_options(train)
 
+
+def _add_evaluate(commands) -> None:
     evaluate = commands.add_parser(
         "evaluate",
         help="re-run a run's saved policy on the real env",
@@ -141,6 +157,8 @@ def make_parser() -> argparse.ArgumentParser:
         "--video", type=Path, metavar="FILE", help="write the first episode as a GIF or MP4"
     )
 
+
+def _add_plot(commands) -> None:
     plot = commands.add_parser(
         "plot",
         help="draw the paper's two panels and the evaluation rates for one or more runs",
@@ -148,13 +166,26 @@ def make_parser() -> argparse.ArgumentParser:
         "success and violation rates of each policy's evaluation rollouts per episode; runs "
         "of one experiment are averaged (mean and spread).",
     )
-    plot.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders")
+    plot.add_argument(
+        "run_dirs", type=Path, nargs="+", metavar="RUN_DIR", help="run folders or sweep folders"
+    )
     plot.add_argument(
         "--output",
         type=Path,
         metavar="FILE",
         help="PNG to write (default: RUN_DIR/plots.png for one run, else ./safetraj-plots.png)",
     )
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The ``safetraj`` argument parser (``--help`` lists every option)."""
+    parser = _Parser(
+        prog="safetraj",
+        description="Safe model-based policy search with pathwise GP samples, on TorchRL.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add_parser, _ in COMMANDS.values():
+        add_parser(commands)
     return parser
 
 
@@ -177,11 +208,16 @@ def _read_config_file(path: Path) -> dict:
 def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
     """Validates everything and creates (or opens) the run folder; nothing before.
 
+    The run folder is returned locked (:meth:`RunDir.lock`). On resume, a larger
+    ``--episodes`` extends the run, and changed options of :data:`RESUMABLE` are saved to
+    its ``config.yaml``.
+
     Returns:
         ``(config, run folder, resume)``.
 
     Raises:
-        ValueError: on any bad input, with nothing created.
+        ValueError: on any bad input (another process writing the folder included), with
+            nothing created or changed.
     """
     given = {
         field.name: getattr(args, field.name)
@@ -206,22 +242,52 @@ def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
             )
     overrides = {name: given[name] for name in RESUMABLE if name in given}
     config = dataclasses.replace(saved, **overrides).resolve()
-    if overrides:
-        with open(run.config_path, "w") as f:
-            yaml.safe_dump(config.to_dict(), f, sort_keys=False)
+    run.lock()  # a second writer stops here
+    try:
+        policy_done = run.episodes_done() - config.random_episodes
+        if policy_done > config.episodes:
+            raise ValueError(
+                f"resume folder {run.path} has already run {policy_done} policy episodes; "
+                f"--episodes must be at least {policy_done} (more extends the run), got "
+                f"{config.episodes}."
+            )
+        if config != saved:
+            run.write_config(config)
+    except BaseException:
+        run.unlock()
+        raise
     return config, run, True
 
 
 def _train(args: argparse.Namespace) -> Callable[[], int]:
     config, run, resume = prepare_train(args)
+    if resume and run.episodes_done() >= config.random_episodes + config.episodes:
+        run.unlock()
+        return lambda: _nothing_left(config, run)
     return lambda: _run_training(config, run, resume)
+
+
+def _nothing_left(config: TrainConfig, run: RunDir) -> int:
+    print(
+        f"{run.path}: nothing left to do, all {config.random_episodes} random and "
+        f"{config.episodes} policy episodes are done; extend the run with safetraj train "
+        f"--resume {run.path} --episodes N (N > {config.episodes})."
+    )
+    return 0
 
 
 def _run_training(config: TrainConfig, run: RunDir, resume: bool) -> int:
     from torchrl_safetraj.trainers.loop import Run
 
     print(f"run folder: {run.path}", flush=True)
-    rows = Run(config, run, resume=resume).train()
+    try:
+        rows = Run(config, run, resume=resume).train()
+    except KeyboardInterrupt:
+        print(
+            f"safetraj: interrupted; continue with safetraj train --resume {run.path}",
+            file=sys.stderr,
+        )
+        return 130
     policy_rows = [row for row in rows if row["phase"] == "policy"]
     first = next((row["episode"] for row in policy_rows if row["success"]), None)
     success = "no success" if first is None else f"first success at episode {first}"
@@ -278,10 +344,8 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
 
 
 def _plot(args: argparse.Namespace) -> Callable[[], int]:
-    runs = [RunDir.open(path, need_checkpoint=False) for path in args.run_dirs]
-    output = args.output
-    if output is None:
-        output = runs[0].plot_path if len(runs) == 1 else Path("safetraj-plots.png")
+    runs, default_output = sweep.open_runs(args.run_dirs)  # a sweep folder: its runs
+    output = default_output if args.output is None else args.output
     if output.suffix.lower() != ".png":
         raise ValueError(f"--output must be a .png file, got {output}.")
     RunDir.check_new(output.parent / ".safetraj-plot")  # writable, creates nothing
@@ -297,24 +361,46 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
     return execute
 
 
+#: subcommand name: (the function that adds its parser, the one that validates its
+#: arguments and returns its ``execute``).
+COMMANDS = {
+    "train": (_add_train, _train),
+    "evaluate": (_add_evaluate, _evaluate),
+    "plot": (_add_plot, _plot),
+    "sweep": (sweep.add_sweep_command, sweep.prepare_sweep),
+}
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    return f"safetraj: warning: {message}\n"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``safetraj`` (and ``python -m torchrl_safetraj``); returns the exit code."""
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # no per-buffer INFO lines
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _format_warning
+    try:
+        return _main(argv)
+    finally:
+        warnings.formatwarning = formatwarning
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = make_parser()
     try:  # validation only: errors past this point are bugs and keep their traceback
         args = parser.parse_args(argv)
-        prepare = {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command]
-        execute = prepare(args)
+        execute = COMMANDS[args.command][1](args)
     except ValueError as err:  # bad input: one line, nothing created
         print(f"safetraj: error: {err}", file=sys.stderr)
         return 2
     try:
         return execute()
+    except RunError as err:  # stopped with the run folder intact: one line
+        print(f"safetraj: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
-        print(
-            "safetraj: interrupted; continue with safetraj train --resume RUN_DIR", file=sys.stderr
-        )
+        print("safetraj: interrupted", file=sys.stderr)
         return 130
 
 
-__all__ = ["RESUMABLE", "main", "make_parser", "prepare_train"]
+__all__ = ["COMMANDS", "RESUMABLE", "main", "make_parser", "prepare_train"]

@@ -1,21 +1,32 @@
-"""The episodic loop end to end on the real cart-pole with a tiny budget (CSV logger)."""
+"""The episodic loop end to end on the real cart-pole with a tiny budget (CSV logger): rows,
+checkpoints, crashes, kills, broken episodes, extension and damaged checkpoints."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
 
 import imageio.v2 as imageio
 import pytest
 import torch
 from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Transform
 
+import torchrl_safetraj.trainers.loop as loop
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.evaluate import evaluation_metrics
+from torchrl_safetraj.trainers.evaluate import evaluation_metrics, make_real_env
 from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
 from torchrl_safetraj.trainers.loop import Run, load_policy
-from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 TINY = dict(episodes=2, policy_steps=3, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20)
 EVAL_EPISODES = 4  # real rollouts per policy evaluation (20 in a real run)
@@ -164,3 +175,162 @@ def test_no_reward_width_schedule_by_default(tmp_path):
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     assert session.reward_width is None
     assert session.exp.model_env.base_env.reward_width is None
+
+
+# -- a run never loses work ----------------------------------------------------------------
+def test_a_crash_in_the_first_update_keeps_the_random_episodes(tmp_path):
+    config = tiny_config(tmp_path, episodes=1)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+
+    def crash():  # an exception in the second policy step of the first update
+        if session.update.stats.steps == 2:
+            raise RuntimeError("crash")
+
+    session.trainer.register_op("post_optim", crash)
+    with pytest.raises(RuntimeError, match="crash"):
+        session.train()
+    run = RunDir.open(config.run_dir)
+    random_row = run.read_metrics()
+    assert [r["episode"] for r in random_row] == [-1]
+    assert run.checkpoint_metadata()["episodes_done"] == 1  # written before the update
+    assert run.checkpoint_metadata()["update_steps"] == 0
+
+    resumed = Run(config, run, resume=True, eval_episodes=1)
+    assert len(resumed.exp.replay_buffer) == random_row[0]["env_steps"]
+    assert resumed.update.pending and resumed.update.resumed is None
+    steps = []
+    resumed.trainer.register_op("post_optim", lambda: steps.append(resumed.update.stats.steps))
+    rows = resumed.train()
+    assert [r["episode"] for r in rows] == [-1, 0]
+    assert steps == [1, 2, 3]  # the whole update (GP fit and K steps) ran again
+    assert rows[1]["num_data"] == random_row[0]["env_steps"]
+
+
+KILLABLE_RUN = """
+import sys
+from torchrl_safetraj.trainers.loop import Run
+from torchrl_safetraj.trainers.run_dir import RunDir
+run = RunDir(sys.argv[1])
+Run(run.read_config(), run, eval_episodes=1).train()
+"""
+
+
+def _update_steps(run: RunDir) -> int:
+    """The policy steps of the newest checkpoint, read while another process writes it."""
+    try:
+        metadata = Checkpoint.manifest(run.checkpoint_path)["metadata"]
+    except (OSError, RuntimeError, KeyError):  # not written yet, or being rotated
+        return 0
+    return metadata["update_steps"]
+
+
+def test_a_run_killed_inside_the_first_update_resumes_from_its_checkpoint(tmp_path):
+    """SIGKILL a run between checkpoints inside its first update (one after every policy
+    step here), then resume: the update goes on from the checkpointed step, on the
+    checkpointed GP, and ends after K steps in all."""
+    K = 60
+    config = tiny_config(
+        tmp_path, episodes=1, policy_steps=K, safety="penalty", checkpoint_interval=0.0
+    )
+    run = RunDir.create(config.run_dir, config)
+    run.unlock()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen([sys.executable, "-c", KILLABLE_RUN, str(run.path)], env=env)
+    deadline = time.monotonic() + 120
+    while _update_steps(run) < 3 and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL  # killed inside the update, not finished
+    with warnings.catch_warnings():  # a kill during a rotation leaves checkpoint.prev
+        warnings.simplefilter("ignore", RuntimeWarning)
+        path = run.latest_checkpoint()
+    killed_at = run.checkpoint_metadata(path)
+    assert killed_at["episodes_done"] == 1 and 3 <= killed_at["update_steps"] < K
+    saved_update = Checkpoint.read_component(path, "trainer_module.run_state")["update"]
+    assert [r["episode"] for r in run.read_metrics()] == [-1]
+
+    calm = dataclasses.replace(config, checkpoint_interval=600.0)
+    resumed = Run(calm, RunDir.open(run.path), resume=True, eval_episodes=1)
+    assert resumed.update.pending and resumed.update.resumed is not None
+    steps = []
+    resumed.trainer.register_op("post_optim", lambda: steps.append(resumed.update.stats.steps))
+    rows = resumed.train()
+    assert steps == list(range(killed_at["update_steps"] + 1, K + 1))
+    assert [r["episode"] for r in rows] == [-1, 0]
+    assert rows[1]["gp_fit_s"] == saved_update["gp_fit_s"]  # no second GP fit
+    assert rows[1]["num_data"] == rows[0]["env_steps"]
+
+
+class NaNObservations(Transform):
+    """A real TorchRL transform that breaks the env's observations while ``active()``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.active = lambda: False
+
+    def _step(self, tensordict, next_tensordict):
+        if self.active():
+            obs = next_tensordict.get("observation")
+            next_tensordict.set("observation", torch.full_like(obs, float("nan")))
+        return next_tensordict
+
+
+def test_an_episode_with_nan_observations_stops_the_run_naming_it(tmp_path, monkeypatch):
+    broken = NaNObservations()
+
+    def broken_env(task, **kwargs):  # TEST MOCK: the real env, with a sensor that fails
+        env = make_real_env(task, **kwargs)
+        env.append_transform(broken)
+        return env
+
+    monkeypatch.setattr(loop, "make_real_env", broken_env)
+    config = tiny_config(tmp_path, random_episodes=2, episodes=1)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    broken.active = lambda: session.exp.state.episodes_done == 1  # the second episode, -1
+    run = session.run
+    with pytest.raises(
+        RunError,
+        match=r"real episode -1 \(random\) has non-finite observation values at step\(s\) "
+        r"1, 2, .*: the env returned NaN or inf\. Nothing of this episode was "
+        r"stored; .* keeps its checkpoint after 1 episode\(s\)\. Fix the env, then continue "
+        r"with safetraj train --resume",
+    ):
+        session.train()
+    rows = run.read_metrics()
+    assert [r["episode"] for r in rows] == [-2]
+    assert len(session.exp.replay_buffer) == rows[0]["env_steps"]
+    assert run.episodes_done() == 1
+    assert not [p for p in run.path.iterdir() if p.name.startswith(".checkpoint")]
+
+
+def test_resume_with_more_episodes_extends_a_finished_run(finished, tmp_path):
+    config, run, session, _, rows = finished
+    copy = RunDir(shutil.copytree(run.path, tmp_path / "copy"))
+    longer = dataclasses.replace(config, episodes=3)
+    extended = Run(longer, copy, resume=True, eval_episodes=EVAL_EPISODES)
+    buffer = extended.exp.replay_buffer
+    assert buffer.storage.max_size == 4 * 50  # (J + E) * the task's horizon, E = 3 now
+    torch.testing.assert_close(buffer[:], session.exp.replay_buffer[:])
+    assert extended.update.pending  # no update ran after the last episode of the short run
+    more = extended.train()
+    assert [r["episode"] for r in more] == [-1, 0, 1, 2]
+    assert repr(more[:3]) == repr(rows)
+    assert more[3]["num_data"] == rows[-1]["total_env_steps"]  # the new update saw all data
+    assert len(buffer) == more[-1]["total_env_steps"]
+
+
+def test_a_truncated_checkpoint_resumes_from_the_previous_one(finished, tmp_path):
+    config, run, _, _, rows = finished
+    copy = RunDir(shutil.copytree(run.path, tmp_path / "copy"))
+    files = [p for p in copy.checkpoint_path.rglob("*") if p.suffix not in (".json", "")]
+    payload = max(files, key=lambda p: p.stat().st_size)  # the replay buffer's data
+    payload.write_bytes(payload.read_bytes()[:100])
+    with pytest.warns(RuntimeWarning, match=r"is damaged: .*resuming from the previous one"):
+        session = Run(config, copy, resume=True, eval_episodes=EVAL_EPISODES)
+    # the previous checkpoint was written after the update that preceded the last episode
+    assert session.exp.state.episodes_done == 2 and not session.update.pending
+    assert len(copy.read_metrics()) == 2  # the last episode's row went with its checkpoint
+    again = session.train()
+    assert [r["episode"] for r in again] == [-1, 0, 1]
+    assert repr(again[:2]) == repr(rows[:2])

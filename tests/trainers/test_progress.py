@@ -1,4 +1,4 @@
-"""The two progress bars: counts and live values."""
+"""The two progress bars (counts and live values), and the plain lines that replace them."""
 
 from __future__ import annotations
 
@@ -19,18 +19,23 @@ def loss_out(kept: float, expected: float, rejected: float) -> TensorDict:
 
 
 def row(*, episode: int, ret: float, success: float, violation: float, rate: float) -> dict:
-    """A metrics row with the columns the episode bar shows."""
+    """A metrics row with the columns the episode bar and line show."""
+    update = math.isnan(rate)  # a random episode: no update before it
     return {
         "episode": episode,
+        "phase": "random" if update else "policy",
         "return": ret,
         "success": success,
         "violation": violation,
         "success_rate": rate,
+        "frac_rejected": math.nan if update else 0.125,
+        "gp_fit_s": math.nan if update else 2.04,
+        "policy_opt_s": math.nan if update else 31.25,
     }
 
 
 def test_bars_count_episodes_and_policy_steps():
-    progress = Progress(total_episodes=4, policy_steps=2, initial=1)
+    progress = Progress(total_episodes=4, policy_steps=2, initial=1, bars=True)
     assert progress.episodes.n == 1
     progress.episode(row(episode=-1, ret=1.5, success=0.0, violation=1.0, rate=math.nan))
     assert progress.episodes.n == 2 and progress.violations == 1
@@ -49,10 +54,20 @@ def test_bars_count_episodes_and_policy_steps():
     assert progress.episodes is None and progress.steps is None
 
 
-def test_disabled_progress_is_silent(capsys):
-    progress = Progress(total_episodes=3, policy_steps=2, enabled=False)
-    progress.episode(row(episode=0, ret=1.0, success=1.0, violation=0.0, rate=0.5))
+def test_without_bars_each_episode_is_one_plain_line(capsys):
+    progress = Progress(total_episodes=3, policy_steps=2, bars=False)
+    progress.episode(row(episode=-1, ret=-0.5, success=0.0, violation=1.0, rate=math.nan))
     progress.start_update(0.1)
     progress.policy_step(loss_out(1.0, 1.0, 0.0))
+    progress.episode(row(episode=0, ret=12.3456, success=1.0, violation=0.0, rate=0.5))
     progress.close()
-    assert capsys.readouterr().err == ""
+    captured = capsys.readouterr()
+    assert captured.err == ""  # no bars
+    assert captured.out.splitlines() == [
+        "episode -1 (random): return -0.500, success no, violation yes, rejected -, "
+        "GP fit -, update -",
+        "episode 0 (policy): return 12.346, success yes, violation no, rejected 12%, "
+        "GP fit 2.0 s, update 31.2 s",
+    ]
+    assert "\r" not in captured.out and "\x1b" not in captured.out
+    assert progress.violations == 1

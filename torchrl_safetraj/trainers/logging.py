@@ -1,9 +1,12 @@
-"""Logging through TorchRL's loggers: W&B (offline by default) or CSV.
+"""Logging through TorchRL's loggers: W&B (offline by default), TensorBoard or CSV.
 
-One W&B run per seed (named like the run folder, resumed by id), grouped by experiment
-(``<task>-<safety>`` unless ``--name`` is given). ``offline`` needs no account and no network:
-``wandb sync <run folder>/wandb/offline-run-*`` uploads later. ``disabled``, or a W&B that
-cannot start, logs to TorchRL's ``CSVLogger`` under ``<run folder>/logs`` instead.
+``--logger wandb`` (the default): one W&B run per seed (named like the run folder, resumed by
+id), grouped by experiment (``<task>-<safety>`` unless ``--name`` is given). ``--wandb
+offline`` needs no account and no network: ``wandb sync <run folder>/wandb/offline-run-*``
+uploads later. ``--wandb disabled``, or a W&B that cannot start, logs to TorchRL's
+``CSVLogger`` under ``<run folder>/logs`` instead. ``--logger tensorboard`` writes TorchRL's
+``TensorboardLogger`` events under ``<run folder>/tensorboard`` (``tensorboard --logdir``
+reads them); ``--logger csv`` is the ``CSVLogger``.
 """
 
 from __future__ import annotations
@@ -12,9 +15,10 @@ import math
 import os
 import warnings
 
+import imageio.v2 as imageio
 import numpy as np
 import torch
-from torchrl.record.loggers import CSVLogger, Logger, WandbLogger
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
@@ -25,8 +29,11 @@ _NOT_SCALARS = {"episode", "phase"}
 
 
 def make_logger(config: TrainConfig, run: RunDir) -> Logger:
-    """The run's TorchRL logger (``WandbLogger`` or ``CSVLogger``, see the module header)."""
-    if config.wandb != "disabled":
+    """The run's TorchRL logger: ``WandbLogger``, ``TensorboardLogger`` or ``CSVLogger``
+    (``config.logger`` and ``config.wandb``, see the module header)."""
+    if config.logger == "tensorboard":
+        return TensorboardLogger(exp_name=config.run_name, log_dir=str(run.path / "tensorboard"))
+    if config.logger == "wandb" and config.wandb != "disabled":
         os.environ.setdefault("WANDB_SILENT", "true")
         try:
             return WandbLogger(
@@ -61,7 +68,8 @@ def log_episode(logger: Logger, row: dict, *, step: int) -> None:
 
 
 def log_media(logger: Logger, *, frames: np.ndarray | None, plot_path, fps: float, step: int):
-    """Logs the evaluation video and the plots to W&B (the CSV logger keeps them as files).
+    """Logs the evaluation video and the plots to W&B or TensorBoard (with the CSV logger
+    they stay files in the run folder).
 
     Args:
         logger: the run's logger.
@@ -70,7 +78,7 @@ def log_media(logger: Logger, *, frames: np.ndarray | None, plot_path, fps: floa
         fps: frames per second of the video.
         step: the step to log at.
     """
-    if not isinstance(logger, WandbLogger):
+    if not isinstance(logger, (WandbLogger, TensorboardLogger)):
         return
     if frames is not None:
         video = torch.from_numpy(frames).permute(0, 3, 1, 2).unsqueeze(0)  # (1, T, C, H, W)
@@ -78,10 +86,15 @@ def log_media(logger: Logger, *, frames: np.ndarray | None, plot_path, fps: floa
             logger.log_video("eval/video", video, step=step, fps=max(1, round(fps)))
         except ImportError:  # moviepy missing: the GIF in the run folder remains
             pass
-    if plot_path is not None:
-        import wandb
+    if plot_path is None:
+        return
+    if isinstance(logger, TensorboardLogger):
+        image = imageio.imread(plot_path)[..., :3]  # (H, W, 3): RGBA PNG without alpha
+        logger.experiment.add_image("plots", image, global_step=step, dataformats="HWC")
+        return
+    import wandb
 
-        logger.experiment.log({"plots": wandb.Image(str(plot_path))})
+    logger.experiment.log({"plots": wandb.Image(str(plot_path))})
 
 
 __all__ = ["PROJECT", "log_episode", "log_media", "make_logger"]

@@ -20,17 +20,23 @@ a policy that is about to be replaced). The stage-by-stage hooks are in :mod:`.h
 
 from __future__ import annotations
 
+import os
+import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorDictRoundRobinWriter
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.record.loggers import Logger, WandbLogger
-from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
+from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase, UpdateWeights
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.gp import GPDynamics
@@ -61,7 +67,7 @@ from torchrl_safetraj.trainers.hooks import (
 from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
 from torchrl_safetraj.trainers.plots import plot_runs
 from torchrl_safetraj.trainers.progress import Progress
-from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
 
@@ -170,22 +176,103 @@ def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictMo
 
 
 def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModule]:
-    """The task and the actor of ``run``'s last checkpoint.
+    """The task and the actor of ``run``'s last (whole) checkpoint.
 
     Raises:
         ValueError: if the checkpoint has no policy that fits the config.
     """
     task = get_task(config.task)
     _, actor = make_actor(config, task)
+    path = run.latest_checkpoint()
     try:
-        Checkpoint(policy=actor).load(run.checkpoint_path, components=["policy"])
+        Checkpoint(policy=actor).load(path, components=["policy"])
     except Exception as err:  # a foreign or damaged checkpoint
         raise ValueError(f"cannot load the policy of {run.path}: {err}") from None
     return task, actor
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (the default of ``TrainConfig.threads``)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+class _RunTrainer(Trainer):
+    """TorchRL's ``Trainer`` whose checkpoints are written by ``save`` (the run folder's
+    verified, rotated checkpoints) instead of to ``save_trainer_file`` directly."""
+
+    def __init__(self, *, save: Callable[[], None], **kwargs) -> None:
+        super().__init__(**kwargs)
+        self._save_to_run = save
+
+    def _save_trainer(self) -> None:
+        self._save_to_run()
+
+
+class UpdateProgress(TrainerHookBase):
+    """Where the policy update after the latest real episode stands (checkpointed).
+
+    A checkpoint is written after every episode, before its update, every
+    ``checkpoint_interval`` seconds inside the update and after it. This records which of
+    these it is, and what continuing an update needs: the steps done, their
+    :class:`~.hooks.UpdateStats`, the seconds spent, the start states of the loss and the
+    parameters :class:`~.hooks.PolicyStepper` would undo a step to.
+
+    Args:
+        state: the run's :class:`~.hooks.RunState`.
+        stats: the update's statistics.
+        refit: the :class:`~.hooks.ModelRefit` hook (start states, start time).
+        stepper: the :class:`~.hooks.PolicyStepper`.
+    """
+
+    def __init__(self, *, state: RunState, stats: UpdateStats, refit: ModelRefit, stepper):
+        self.state = state
+        self.stats = stats
+        self.refit = refit
+        self.stepper = stepper
+        self.running = False  # between the GP fit and the end of the policy steps
+        self.finished_after = -1  # episodes done when the latest update ended
+        self.resumed: dict[str, Any] | None = None  # an update cut off in a checkpoint
+
+    @property
+    def pending(self) -> bool:
+        """Whether the update after the latest episode has not run (or not to its end)."""
+        return self.state.updating and self.finished_after != self.state.episodes_done
+
+    def start(self) -> None:
+        self.running = True
+
+    def finish(self) -> None:
+        if self.running:
+            self.running, self.finished_after = False, self.state.episodes_done
+
+    def state_dict(self) -> dict[str, Any]:
+        running = self.running
+        return {
+            "finished_after": self.finished_after,
+            "running": running,
+            "stats": dict(vars(self.stats)) if running else {},
+            "elapsed_s": time.perf_counter() - self.refit.started if running else 0.0,
+            "start": self.refit.start.to_dict() if running else {},
+            # PolicyStepper's undo point (same package, so its private state is ours to keep)
+            "last_kept": self.stepper._last_kept if running else None,
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.finished_after = int(state_dict["finished_after"])
+        self.running = False
+        self.resumed = dict(state_dict) if state_dict["running"] else None
+
+
 class Run:
     """A training run in its folder: builds the Trainer, its hooks and its logger.
+
+    The run takes the folder's writer lock (:meth:`RunDir.lock`) until :meth:`train` ends.
+    A checkpoint is written after every real episode and before the update that follows it
+    (the random episodes are never lost to a crash in the first update), every
+    ``config.checkpoint_interval`` seconds inside an update, and after it. A resumed run
+    continues from the newest whole checkpoint, inside an update if it was cut off there.
 
     Args:
         config: the resolved config.
@@ -194,6 +281,10 @@ class Run:
         logger: a TorchRL logger (default: :func:`~.logging.make_logger`).
         eval_episodes: real rollouts that score each new policy (the ``success_rate``,
             ``violation_rate``, ``eval_*`` columns of ``metrics.csv``).
+
+    Raises:
+        ValueError: if another process writes the folder, or it has no usable checkpoint
+            to resume from.
     """
 
     def __init__(
@@ -205,6 +296,8 @@ class Run:
         logger: Logger | None = None,
         eval_episodes: int = EVAL_EPISODES,
     ) -> None:
+        run.lock()
+        torch.set_num_threads(config.threads or available_cores())
         self.config = config
         self.run = run
         self.eval_episodes = eval_episodes
@@ -215,16 +308,19 @@ class Run:
         self.progress = None
         self._eval_env = None  # the real env of the evaluation rollouts, reused
         self._video_env = None  # the same, rendering
-        self.trainer = trainer = Trainer(
+        self._saved_at = time.monotonic()
+        stepper = PolicyStepper(
+            stats, on_step=self._on_policy_step, min_kept_fraction=config.min_kept_fraction
+        )
+        self.trainer = trainer = _RunTrainer(
+            save=self._save_checkpoint,
             collector=exp.collector,
             total_frames=state.total_episodes * exp.task.horizon,
             frame_skip=1,
             optim_steps_per_batch=config.policy_steps,
             loss_module=exp.loss,
             optimizer=exp.optimizer,
-            optimization_stepper=PolicyStepper(
-                stats, on_step=self._on_policy_step, min_kept_fraction=config.min_kept_fraction
-            ),
+            optimization_stepper=stepper,
             replay_buffer=exp.replay_buffer,
             logger=self.logger,
             clip_grad_norm=True,
@@ -239,10 +335,12 @@ class Run:
         # Trainer(seed=...) re-seeds the env, which resets it, after the collector's own reset:
         # without a fresh reset the first stored observation would not be the state stepped from
         exp.collector.reset()
+        trainer.register_op("batch_process", self._check_episode)  # before it is stored
         trainer.register_op("batch_process", ReplayBufferTrainer(exp.replay_buffer).extend)
         state.register(trainer)
         trainer.register_module("gp", exp.gp)
         EpisodeLog(state=state, task=exp.task, write=self._write_row).register(trainer)
+        trainer.register_op("pre_steps_log", self._checkpoint_before_update)
         self.lr_decay = LRDecay(
             exp.optimizer, lr=config.lr, decay=config.lr_decay, steps=config.policy_steps
         )
@@ -261,6 +359,8 @@ class Run:
             fallback=self.safe_policy.restore,
         )
         self.refit.register(trainer)
+        self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, stepper=stepper)
+        trainer.register_module("update_progress", self.update)
         self.lr_decay.register(trainer)
         self.reward_width = None
         if config.reward_width_start is not None:
@@ -268,21 +368,113 @@ class Run:
                 exp.model_env.base_env,
                 initial=config.reward_width_start,
                 steps=round(config.reward_width_steps * config.policy_steps),
+                updates=config.reward_width_updates,
             )
             self.reward_width.register(trainer)
+        trainer.register_op("post_optim", self._checkpoint_in_update)  # after the lr decay
         UpdateWeights(exp.collector, update_weights_interval=1).register(trainer)
         PolicyEvaluation(
             state=state, refit=self.refit, stats=stats, evaluate=self._evaluate
         ).register(trainer)
+        trainer.register_op("post_steps_log", lambda batch: self.update.finish())
         trainer.register_op("shutdown", self._finish)
         if resume:
-            trainer.load_from_file(run.checkpoint_path)
+            self._load(run.latest_checkpoint())
             run.truncate_metrics(state.episodes_done)
             # a fresh env stream for the episodes still to come (re-seeding resets the env)
             exp.collector.set_seed(config.seed + 1000 * state.episodes_done)
             exp.collector.reset()
 
+    # -- checkpoints ----------------------------------------------------------------------
+    def _save_checkpoint(self) -> None:
+        metadata = {
+            "episodes_done": self.exp.state.episodes_done,
+            "update_steps": self.update.stats.steps if self.update.running else 0,
+            "replay_capacity": self.exp.replay_buffer.storage.max_size,
+        }
+        self.run.save_checkpoint(self.trainer._sync_checkpoint_components(), metadata=metadata)
+        self._saved_at = time.monotonic()
+
+    def _checkpoint_before_update(self, batch) -> None:
+        if self.exp.state.updating:  # else the Trainer's own checkpoint follows at once
+            self._save_checkpoint()
+
+    def _checkpoint_in_update(self) -> None:
+        if time.monotonic() - self._saved_at >= self.config.checkpoint_interval:
+            self._save_checkpoint()
+
+    def _load(self, path) -> None:
+        """Loads the checkpoint at ``path``; a run extended with more episodes loads its
+        replay buffer at the saved size, then moves it into the larger one."""
+        buffer = self.exp.replay_buffer
+        size = buffer.storage.max_size
+        saved = self.run.checkpoint_metadata(path).get("replay_capacity", size)
+        if saved != size:
+            _replace_storage(buffer, saved)
+        self.trainer.load_from_file(path)
+        if saved != size:
+            data = buffer[:]
+            _replace_storage(buffer, size)
+            buffer.extend(data)
+
+    def _run_pending_update(self) -> None:
+        """The update the checkpoint was written before (or inside), then its checkpoint."""
+        trainer, resumed = self.trainer, self.update.resumed
+        if resumed is None:
+            trainer.optim_steps(None)  # the GP refit and K policy steps, as in the loop
+        else:
+            self._restore_update(resumed)
+            for _ in range(self.config.policy_steps - self.update.stats.steps):
+                trainer._optim_count += 1
+                try:
+                    sub_batch = trainer._process_optim_batch_hook(None)
+                except StopIteration:
+                    break
+                trainer.optimization_stepper.step(trainer, sub_batch)
+                trainer._post_optim_hook()
+        trainer._post_steps_hook()
+        trainer._post_steps_log_hook(None)
+        self._save_checkpoint()
+
+    def _restore_update(self, resumed: dict[str, Any]) -> None:
+        """Puts the hooks back where a checkpoint inside an update left them; the model
+        env draws fresh paths from the restored GP."""
+        exp = self.exp
+        vars(self.update.stats).update(resumed["stats"])
+        self.update.stepper._last_kept = resumed["last_kept"]
+        self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
+        self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
+        exp.world_model.mode = "sample"
+        exp.model_env.base_env.resample()
+        if self.reward_width is not None:
+            self.reward_width.reset(self.exp.state.next_episode)
+            for _ in range(self.update.stats.steps):
+                self.reward_width()
+        self.update.start()
+        if self.progress is not None:
+            self.progress.start_update(exp.state.update["gp_fit_s"])
+
     # -- hook callbacks ------------------------------------------------------------------
+    def _check_episode(self, batch: TensorDictBase) -> None:
+        """Refuses a real episode with non-finite observations or rewards (nothing of it
+        is stored, logged or checkpointed)."""
+        state = self.exp.state
+        for key in ("observation", ("next", "observation"), ("next", "reward")):
+            values = batch.get(key)
+            bad = ~torch.isfinite(values.reshape(values.shape[0], -1)).all(-1)
+            if bad.any():
+                steps = bad.nonzero().flatten().tolist()
+                phase = "random" if state.collecting_random else "policy"
+                raise RunError(
+                    f"real episode {state.next_episode} ({phase}) has non-finite "
+                    f"{'/'.join(key) if isinstance(key, tuple) else key} values at step(s) "
+                    f"{', '.join(map(str, steps[:5]))}{', ...' if len(steps) > 5 else ''}: "
+                    f"the env returned NaN or inf. Nothing of this episode was stored; "
+                    f"{self.run.path} keeps its checkpoint after {state.episodes_done} "
+                    f"episode(s). Fix the env, then continue with safetraj train --resume "
+                    f"{self.run.path}"
+                )
+
     def _write_row(self, row: dict) -> None:
         self.safe_policy.record(row)
         self.run.append_metrics(row)
@@ -291,9 +483,10 @@ class Run:
             self.progress.episode(row)
 
     def _on_update_start(self, gp_fit_s: float) -> None:
+        self.update.start()
         self.lr_decay.reset()
         if self.reward_width is not None:
-            self.reward_width.reset()
+            self.reward_width.reset(self.exp.state.next_episode)
         if self.progress is not None:
             self.progress.start_update(gp_fit_s)
 
@@ -348,22 +541,40 @@ class Run:
 
     # -- running -------------------------------------------------------------------------
     def train(self) -> list[dict]:
-        """Runs the remaining episodes; returns all metrics rows of the run."""
+        """Runs the remaining episodes (first the rest of an update a checkpoint cut off);
+        returns all metrics rows of the run. Releases the folder's lock when it ends."""
         state = self.exp.state
-        if state.episodes_done >= state.total_episodes:
-            return self.run.read_metrics()
-        self.progress = Progress(
-            total_episodes=state.total_episodes,
-            policy_steps=self.config.policy_steps,
-            initial=state.episodes_done,
-            enabled=self.config.progress,
-        )
         try:
+            if state.episodes_done >= state.total_episodes:
+                return self.run.read_metrics()
+            self.progress = Progress(
+                total_episodes=state.total_episodes,
+                policy_steps=self.config.policy_steps,
+                initial=state.episodes_done,
+                bars=self.config.progress and sys.stdout.isatty(),
+            )
+            if self.update.pending:
+                self._run_pending_update()
             self.trainer.train()
         finally:
             if isinstance(self.logger, WandbLogger):
                 self.logger.experiment.finish()
+            self.run.unlock()
         return self.run.read_metrics()
 
 
-__all__ = ["Experiment", "Run", "build", "load_policy", "make_actor"]
+def _replace_storage(buffer: TensorDictReplayBuffer, size: int) -> None:
+    """Gives ``buffer`` an empty storage of ``size`` transitions and a fresh writer."""
+    buffer.set_storage(LazyTensorStorage(size))
+    buffer.set_writer(TensorDictRoundRobinWriter())
+
+
+__all__ = [
+    "Experiment",
+    "Run",
+    "UpdateProgress",
+    "available_cores",
+    "build",
+    "load_policy",
+    "make_actor",
+]
