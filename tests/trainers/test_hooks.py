@@ -255,6 +255,21 @@ def test_reward_width_schedule_of_zero_steps_is_the_tasks_width(make_linear_gp, 
     assert env.reward_width is None
 
 
+def test_reward_width_schedule_runs_only_in_its_first_updates(make_linear_gp, box_task):
+    env = _model_env(make_linear_gp, box_task)
+    schedule = RewardWidthSchedule(env, initial=1.25, steps=4, updates=2)
+    for update, first_width in ((0, 1.25), (1, 1.25), (2, None), (5, None)):
+        schedule.reset(update)
+        assert env.reward_width == first_width
+        schedule()
+        assert env.reward_width == (None if first_width is None else pytest.approx(1.0))
+
+
+def test_reward_width_schedule_rejects_bad_updates(make_linear_gp, box_task):
+    with pytest.raises(ValueError, match="updates must be an int or None, got 1.5"):
+        RewardWidthSchedule(_model_env(make_linear_gp, box_task), initial=1.0, steps=2, updates=1.5)
+
+
 def test_warmup_policy_is_random_then_the_actor():
     task = get_task("cartpole")
     env = make_real_env(task)

@@ -91,6 +91,7 @@ class TrainConfig:
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
     reward_width_start: float | None = None  #: imagined reward width at each update's start.
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
+    reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
     name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
@@ -166,6 +167,8 @@ class TrainConfig:
             raise ValueError(
                 f"checkpoint_interval must be a number of seconds >= 0, got {self.checkpoint_interval!r}."
             )
+        if self.reward_width_updates is not None:
+            _integer("reward_width_updates", self.reward_width_updates, 1)
         if self.path_pool is not None:
             _integer("path_pool", self.path_pool, self.num_paths)
         for name in ("lr", "clip_norm", "policy_lengthscale"):

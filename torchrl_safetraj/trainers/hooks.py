@@ -455,8 +455,12 @@ class RewardWidthSchedule(TrainerHookBase):
     so the last steps, and the ``expected_return`` they report, score the paper's objective.
     Only the reward changes: the penalty and the rejection of violating trajectories do not.
 
-    :meth:`reset` starts the schedule (called before every update); the hook runs after
-    every policy step (``post_optim``).
+    With ``updates = n`` only the first ``n`` updates start wide: once a policy has left
+    the still start, the task's reward has a gradient of its own, and a wide one barely
+    tells a hold from a near-miss (at 1 m a swing to ``0.9 pi`` scores 0.99 of a hold).
+
+    :meth:`reset` starts the schedule (called before every update with its index); the hook
+    runs after every policy step (``post_optim``).
 
     Args:
         model_env: the :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv` (its
@@ -465,24 +469,35 @@ class RewardWidthSchedule(TrainerHookBase):
     Keyword Args:
         initial: the width of the first step, ``> 0``.
         steps: policy steps from ``initial`` to the task's width (``0``: no schedule).
+        updates: how many updates, from the first, run the schedule (``None``: all).
     """
 
-    def __init__(self, model_env, *, initial: float, steps: int) -> None:
+    def __init__(
+        self, model_env, *, initial: float, steps: int, updates: int | None = None
+    ) -> None:
+        if updates is not None and (isinstance(updates, bool) or not isinstance(updates, int)):
+            raise ValueError(
+                f"RewardWidthSchedule: updates must be an int or None, got {updates!r}."
+            )
         self.env = model_env
         self.initial = float(initial)
         self.final = float(model_env.task.reward_width)
         self.steps = steps
+        self.updates = updates
         self.step = 0
+        self.active = True
 
     def _apply(self) -> None:
-        if self.step >= self.steps:
+        if not self.active or self.step >= self.steps:
             self.env.reward_width = None  # the task's own, exactly
             return
         frac = self.step / self.steps
         self.env.reward_width = self.initial + frac * (self.final - self.initial)
 
-    def reset(self) -> None:
+    def reset(self, update: int = 0) -> None:
+        """Restarts the schedule for update number ``update`` (0 is the run's first)."""
         self.step = 0
+        self.active = self.updates is None or update < self.updates
         self._apply()
 
     def __call__(self) -> None:
