@@ -4,6 +4,7 @@ checkpoints, crashes, kills, broken episodes, extension and damaged checkpoints.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import math
 import os
 import shutil
@@ -17,6 +18,7 @@ import imageio.v2 as imageio
 import pytest
 import torch
 from torchrl.checkpoint import Checkpoint
+from torchrl.checkpoint._checkpoint import StateDictCheckpointAdapter
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Transform
 
@@ -334,3 +336,36 @@ def test_a_truncated_checkpoint_resumes_from_the_previous_one(finished, tmp_path
     again = session.train()
     assert [r["episode"] for r in again] == [-1, 0, 1]
     assert repr(again[:2]) == repr(rows[:2])
+
+
+def test_a_full_disk_during_a_checkpoint_stops_the_run_with_the_previous_one_intact(
+    tmp_path, monkeypatch
+):
+    config = tiny_config(tmp_path, episodes=1)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    run, write, kept = session.run, StateDictCheckpointAdapter.save, {}
+
+    def disk_full_after_the_first_checkpoint(self, *args, **kwargs):
+        """TEST MOCK: the disk is full from the second checkpoint on (after the update)."""
+        if not run.has_checkpoint():
+            return write(self, *args, **kwargs)
+        if not kept:  # what the folder held when the disk filled up
+            kept.update({p: p.read_bytes() for p in run.path.rglob("*") if p.is_file()})
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(StateDictCheckpointAdapter, "save", disk_full_after_the_first_checkpoint)
+    with pytest.raises(
+        RunError,
+        match=r"cannot write the checkpoint of .* \(No space left on device\); the last "
+        r"checkpoint, .*checkpoint, is intact\. Free some space and continue with: safetraj "
+        r"train --resume",
+    ):
+        session.train()
+    assert any(run.checkpoint_path in p.parents for p in kept)
+    # every file is as it was (the plots are redrawn when the Trainer shuts down)
+    assert all(p.read_bytes() == data for p, data in kept.items() if p.name != "plots.png")
+    assert not [p for p in run.path.iterdir() if p.name.startswith(".checkpoint")]
+    monkeypatch.undo()  # space again: the run goes on from the checkpoint before the update
+    resumed = Run(config, RunDir.open(run.path), resume=True, eval_episodes=1)
+    assert resumed.exp.state.episodes_done == 1 and resumed.update.pending
+    assert [r["episode"] for r in resumed.train()] == [-1, 0]
