@@ -19,6 +19,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from tests.trainers.test_plots import make_run
 from torchrl_safetraj.cli import main
+from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers import plots
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.run_dir import RunDir
@@ -60,7 +61,9 @@ def read_summary(folder: Path) -> list[dict]:
 
 
 def checkpointed_buffer(run: RunDir) -> TensorDictReplayBuffer:
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10 * 50))
+    config = run.read_config()
+    size = (config.random_episodes + config.episodes) * get_task(config.task).horizon
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(size))  # as the run sizes it
     Checkpoint(replay_buffer=buffer).load(run.checkpoint_path, components=["replay_buffer"])
     return buffer
 
@@ -170,9 +173,10 @@ def test_a_killed_worker_fails_one_run_and_resume_finishes_it_with_the_same_buff
     os.kill(pid, signal.SIGKILL)
     stdout, _ = process.communicate(timeout=400)
     assert process.returncode == 1, stdout
-    (failed,) = [line for line in stdout.splitlines() if "FAILED" in line]
+    # (Ray itself prints a "(raylet) A worker died ..." line too)
+    (failed,) = [line for line in stdout.splitlines() if line.startswith("cartpole-penalty seed 1")]
     assert failed.startswith("cartpole-penalty seed 1: FAILED after ")
-    assert "worker died" in failed
+    assert "The worker died unexpectedly" in failed
     assert sum(line.endswith("s") and ": return " in line for line in stdout.splitlines()) == 3
     assert [r["status"] for r in read_summary(tmp_path)] == ["finished", "failed"] + [
         "finished"
@@ -245,6 +249,7 @@ def test_without_ray_train_works_and_sweep_says_how_to_install(tmp_path):
 import sys
 sys.modules["ray"] = None  # test mock: no Ray
 from torchrl_safetraj.cli import main
+from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.loop import build
 
