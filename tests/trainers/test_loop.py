@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import json
 import math
 import os
 import shutil
@@ -369,3 +370,24 @@ def test_a_full_disk_during_a_checkpoint_stops_the_run_with_the_previous_one_int
     resumed = Run(config, RunDir.open(run.path), resume=True, eval_episodes=1)
     assert resumed.exp.state.episodes_done == 1 and resumed.update.pending
     assert [r["episode"] for r in resumed.train()] == [-1, 0]
+
+
+def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, tmp_path):
+    """Checkpoints written before UpdateProgress (and files.json) existed."""
+    config, run, _, _, rows = finished
+    copy = RunDir(shutil.copytree(run.path, tmp_path / "copy"))
+    for path in (copy.checkpoint_path, copy.previous_checkpoint_path):
+        manifest = json.loads((path / "manifest.json").read_text())
+        manifest["components"].pop("trainer_module.update_progress")
+        (path / "manifest.json").write_text(json.dumps(manifest))
+        (path / "files.json").unlink()
+    session = Run(dataclasses.replace(config, episodes=3), copy, resume=True)
+    assert session.exp.state.episodes_done == 3
+    assert len(session.exp.replay_buffer) == rows[-1]["total_env_steps"]
+    assert session.update.pending  # no update ran after the old last episode
+    session.run.unlock()
+    shutil.rmtree(copy.checkpoint_path)  # the one before: written after an update
+    with pytest.warns(RuntimeWarning, match=r"checkpoint is missing; resuming from the previous"):
+        session = Run(config, copy, resume=True)
+    assert session.exp.state.episodes_done == 2 and not session.update.pending
+    session.run.unlock()

@@ -405,13 +405,18 @@ class Run:
 
     def _load(self, path) -> None:
         """Loads the checkpoint at ``path``; a run extended with more episodes loads its
-        replay buffer at the saved size, then moves it into the larger one."""
+        replay buffer at the saved size, then moves it into the larger one. A checkpoint of
+        an older safetraj (no ``update_progress``) was written after an episode's update."""
         buffer = self.exp.replay_buffer
         size = buffer.storage.max_size
         saved = self.run.checkpoint_metadata(path).get("replay_capacity", size)
         if saved != size:
             _replace_storage(buffer, saved)
-        self.trainer.load_from_file(path)
+        legacy = "trainer_module.update_progress" not in Checkpoint.manifest(path)["components"]
+        self.trainer.load_from_file(path, strict="warn" if legacy else None)
+        if legacy:  # written by an older safetraj: after an episode and its update, if any
+            state = self.exp.state
+            self.update.finished_after = state.episodes_done if state.update else -1
         if saved != size:
             data = buffer[:]
             _replace_storage(buffer, size)
