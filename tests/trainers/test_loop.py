@@ -391,3 +391,14 @@ def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, t
         session = Run(config, copy, resume=True)
     assert session.exp.state.episodes_done == 2 and not session.update.pending
     session.run.unlock()
+
+
+def test_threads_set_torchs_thread_count(tmp_path):
+    before = torch.get_num_threads()
+    try:
+        for threads, expected in ((None, loop.available_cores()), (1, 1)):
+            config = tiny_config(tmp_path / str(threads), threads=threads)
+            Run(config, RunDir.create(config.run_dir, config)).run.unlock()
+            assert torch.get_num_threads() == expected
+    finally:
+        torch.set_num_threads(before)
