@@ -126,13 +126,17 @@ def test_a_failed_metrics_write_leaves_the_old_file_whole(tmp_path, config, monk
 
 
 # -- the writer's lock ---------------------------------------------------------------------
+# another writer, as RunDir.lock takes the lock (flock on .lock, its PID inside), without the
+# seconds of importing torch; tests/test_cli.py has a real safetraj process as the holder
 HOLD_LOCK = """
-import sys, time
-from torchrl_safetraj.trainers.run_dir import RunDir
-run = RunDir(sys.argv[1])
-run.lock()
-print("locked", flush=True)
-time.sleep(60)
+import fcntl, os, sys, time
+with open(os.path.join(sys.argv[1], ".lock"), "a+") as f:
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    f.truncate(0)
+    f.write(f"{os.getpid()}\\n")
+    f.flush()
+    print("locked", flush=True)
+    time.sleep(60)
 """
 
 
