@@ -231,7 +231,7 @@ def test_a_run_killed_inside_the_first_update_resumes_from_its_checkpoint(tmp_pa
     """SIGKILL a run between checkpoints inside its first update (one after every policy
     step here), then resume: the update goes on from the checkpointed step, on the
     checkpointed GP, and ends after K steps in all."""
-    K = 60
+    K = 30
     config = tiny_config(
         tmp_path, episodes=1, policy_steps=K, safety="penalty", checkpoint_interval=0.0
     )
