@@ -3,6 +3,8 @@
 import pytest
 import torch
 
+from torchrl_safetraj.models.pathwise import _EVAL_SCRATCH, orthogonal_gaussian, path_memory
+
 NUM_PATHS = 2000
 # Each Monte-Carlo estimate must fall within Z_TOL standard errors of the exact value. The standard
 # error of the sample variance is estimated from the samples' fourth moment, so it holds for the
@@ -192,3 +194,125 @@ def test_gradient_pass_leaves_paths_unchanged(exact_gp, test_inputs, shared_basi
     after = paths.state_dict()
     assert all(torch.equal(after[name], value) for name, value in before.items())
     assert torch.equal(paths(obs.detach(), act, pid), plain)
+
+
+# -- memory: the formula, the budget, chunked draws and evaluations ------------------------
+
+
+def _status_bytes(field: str) -> int:
+    with open("/proc/self/status") as status:
+        line = next(line for line in status if line.startswith(field + ":"))
+    return int(line.split()[1]) * 1024
+
+
+def _peak_growth(fn) -> int:
+    """Peak growth of the resident set while ``fn`` runs (Linux: resets the high-water mark)."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    ctypes.CDLL("libc.so.6").malloc_trim(0)
+    with open("/proc/self/clear_refs", "w") as refs:
+        refs.write("5")
+    before = _status_bytes("VmRSS")
+    out = fn()
+    return _status_bytes("VmHWM") - before, out
+
+
+@pytest.mark.parametrize("shared_basis", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_path_memory_counts_the_stored_tensors_exactly(exact_gp, shared_basis, dtype):
+    paths = exact_gp.sample_paths(7, num_features=33, shared_basis=shared_basis, dtype=dtype)
+    held, peak = path_memory(
+        num_paths=7,
+        num_features=33,
+        num_outputs=2,
+        num_inputs=3,
+        num_support=exact_gp.num_data,
+        shared_basis=shared_basis,
+        dtype=dtype,
+        solve_dtype=torch.float64,
+    )
+    assert sum(b.nbytes for b in paths.buffers()) == held
+    assert paths.num_features == (34 if shared_basis else 17)  # 17 frequencies, cos and sin
+    assert peak > held
+
+
+def test_draw_peak_memory_stays_within_the_formula(exact_gp):
+    """A 2000-path draw of 2048 features (82 MB of float32 basis): the resident set grows by at
+    least what the paths hold and at most the formula's peak (the old draw peaked at 5x)."""
+    kwargs = {"num_features": 2048, "dtype": torch.float32}
+    growth, paths = _peak_growth(lambda: exact_gp.sample_paths(2000, **kwargs))
+    held, peak = path_memory(
+        num_paths=2000,
+        num_features=2048,
+        num_outputs=2,
+        num_inputs=3,
+        num_support=exact_gp.num_data,
+        shared_basis=False,
+        dtype=torch.float32,
+        solve_dtype=torch.float64,
+    )
+    assert 0.9 * held < growth < peak, (held / 2**20, growth / 2**20, peak / 2**20)
+    del paths
+
+
+def test_evaluating_many_rows_needs_bounded_scratch(exact_gp):
+    """All 2000 paths at once with gradients: the scratch stays near _EVAL_SCRATCH, where
+    gathering every row's basis would take 2000 x 4 x 2 x 1024 x 4 bytes = 66 MB more."""
+    paths = exact_gp.sample_paths(2000, num_features=2048, dtype=torch.float32)
+    obs = torch.randn(2000, 2, requires_grad=True)
+    act = torch.randn(2000, 1)
+    pid = torch.arange(2000)
+    growth, _ = _peak_growth(lambda: paths(obs, act, pid).sum().backward())
+    assert paths.rows_per_chunk < 2000  # the evaluation is chunked at this size
+    assert growth < _EVAL_SCRATCH + 16 * 2**20, growth / 2**20
+
+
+@pytest.mark.parametrize("shared_basis", [False, True])
+def test_chunked_evaluation_matches_one_chunk(exact_gp, test_inputs, shared_basis):
+    obs, act = test_inputs
+    paths = exact_gp.sample_paths(5, shared_basis=shared_basis)
+    pid = torch.tensor([4, 0, 3, 1, 2, 4])
+
+    def value_and_grad():
+        o = obs.clone().requires_grad_()
+        out = paths(o, act, pid)
+        out.pow(2).sum().backward()
+        return out.detach(), o.grad
+
+    whole = value_and_grad()
+    paths.rows_per_chunk = 4  # two chunks of 4 and 2 rows
+    chunked = value_and_grad()
+    for a, b in zip(whole, chunked, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_a_draw_over_budget_is_refused_before_allocating(exact_gp):
+    with pytest.raises(ValueError, match=r"num_paths=4000, num_features=4096\) would need \d+ MiB"):
+        exact_gp.sample_paths(4000, num_features=4096, max_memory=2**28)
+    with pytest.raises(ValueError, match="Lower num_paths or num_features"):
+        exact_gp.sample_paths(4000, num_features=4096, max_memory=2**28)
+    growth, _ = _peak_growth(
+        lambda: pytest.raises(ValueError, exact_gp.sample_paths, 10**6, num_features=4096)
+    )
+    assert growth < 2**20  # a draw of 10^6 paths (164 GB in float64) allocates nothing
+
+
+def test_orthogonal_frequencies_are_standard_normal_rows():
+    """Rows orthogonal within a block; over blocks, mean 0, covariance I, E|w|^2 = dim."""
+    omega = orthogonal_gaussian((20000, 3), 3, dtype=torch.float64, generator=_gen(0))
+    gram = omega @ omega.transpose(-1, -2)
+    off_diagonal = gram - torch.diag_embed(gram.diagonal(dim1=-2, dim2=-1))
+    assert off_diagonal.abs().max() < 1e-12
+    rows = omega.reshape(-1, 3)
+    se = (1 / rows.shape[0]) ** 0.5  # standard error of a mean of unit-variance numbers
+    assert rows.mean(0).abs().max() < 4.5 * se
+    cov = rows.T @ rows / rows.shape[0]
+    assert (cov - torch.eye(3, dtype=torch.float64)).abs().max() < 4.5 * 2**0.5 * se
+    sq_norms = rows.pow(2).sum(-1)  # chi-squared with 3 degrees of freedom: mean 3, var 6
+    assert (sq_norms.mean() - 3).abs() < 4.5 * (6 / rows.shape[0]) ** 0.5
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)

@@ -21,26 +21,14 @@ import copy
 
 import gpytorch
 import torch
-from linear_operator.utils.errors import NanError, NotPSDError
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_safetraj.models.pathwise import GPSamplePaths, draw_paths
+from torchrl_safetraj.models._fitting import exact_objective, minimise, sparse_objective
+from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
 
 _NEXT_OBS = ("next", "observation")
-
-
-class _BatchGP(gpytorch.models.ExactGP):
-    """A zero-mean exact GP with ``D`` independent outputs as a batch (fitting only)."""
-
-    def __init__(self, inputs, targets, likelihood, covar_module):
-        super().__init__(inputs, targets, likelihood)
-        self.mean_module = gpytorch.means.ZeroMean(batch_shape=targets.shape[:1])
-        self.covar_module = covar_module
-
-    def forward(self, x):
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
 class GPDynamics(nn.Module):
@@ -60,7 +48,15 @@ class GPDynamics(nn.Module):
             paper (Sec. III, ``m = 0``): far from the data a path predicts no change of state.
             ``True`` centres the targets on their data mean instead (a constant prior mean),
             which makes every imagined state drift at the data's average rate far from the data.
-        max_iter: L-BFGS iterations per :meth:`fit`.
+        max_iter: L-BFGS iterations on at most ``fit_subset_size`` transitions: all of them
+            when there are no more, else a random subset of that many (an evaluation ``(N /
+            fit_subset_size)^3`` times cheaper) as the first stage of a fit from scratch.
+        refine_iter: L-BFGS iterations on all ``N > fit_subset_size`` transitions: after the
+            subset stage of a fit from scratch, or alone in a warm-started refit (which thus
+            costs about ``refine_iter`` evaluations of the full likelihood).
+        fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
+        fit_tolerance: L-BFGS stops when the loss (per datum, summed over outputs) changes by
+            less than this.
         dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
             can be cast for fast rollouts with ``sample_paths(..., dtype=torch.float32)``.
 
@@ -89,6 +85,9 @@ class GPDynamics(nn.Module):
         min_lengthscale: float = 0.1,
         center_targets: bool = False,
         max_iter: int = 100,
+        refine_iter: int = 10,
+        fit_subset_size: int = 300,
+        fit_tolerance: float = 1e-6,
         dtype: torch.dtype = torch.float64,
     ):
         super().__init__()
@@ -103,7 +102,15 @@ class GPDynamics(nn.Module):
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.num_inducing = num_inducing
+        if fit_subset_size < 2 or refine_iter < 1 or fit_tolerance < 0:
+            raise ValueError(
+                f"fit_subset_size must be >= 2, refine_iter >= 1 and fit_tolerance >= 0, got "
+                f"{fit_subset_size}, {refine_iter} and {fit_tolerance}."
+            )
         self.max_iter = max_iter
+        self.refine_iter = refine_iter
+        self.fit_subset_size = fit_subset_size
+        self.fit_tolerance = fit_tolerance
         self.noise_floor = noise_floor
         self.min_lengthscale = min_lengthscale
         self.center_targets = center_targets
@@ -152,8 +159,13 @@ class GPDynamics(nn.Module):
     def fit(self, data: TensorDictBase) -> GPDynamics:
         """Fits the hyper-parameters by maximum marginal likelihood (Eq. 4).
 
-        A refit warm-starts from the previous hyper-parameters (mapped to the new data's
-        standardisation), so calling it once per episode is cheap.
+        The ``D`` outputs are fitted as one batch with the analytic gradient of the exact
+        likelihood (or autograd through Titsias' collapsed bound for the sparse GP; see
+        :mod:`._fitting`). From scratch, L-BFGS runs ``max_iter`` iterations on a random subset of
+        ``fit_subset_size`` transitions, then ``refine_iter`` on all of them. A refit
+        warm-starts from the previous hyper-parameters (mapped to the new data's
+        standardisation) and runs the ``refine_iter`` iterations alone, so calling it once per
+        episode is cheap; the default start is tried only if the warm start diverges.
 
         Args:
             data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
@@ -172,11 +184,8 @@ class GPDynamics(nn.Module):
         stats = _standardisation(inputs, targets, center_targets=self.center_targets)
         x = (inputs - stats[0]) / stats[1]
         y = ((targets - stats[2]) / stats[3]).T.contiguous()  # (D, N)
-        x = x.expand(self.obs_dim, *x.shape)
-        for covar, likelihood, inducing in self._starting_points(inputs, *stats):
-            if inducing is not None:
-                covar = gpytorch.kernels.InducingPointKernel(covar, inducing, likelihood)
-            loss = _maximise_marginal_likelihood(_BatchGP(x, y, likelihood, covar), self.max_iter)
+        for covar, likelihood, inducing, warm in self._starting_points(inputs, *stats):
+            raw, inducing, loss = self._optimise(x, y, _raw(covar, likelihood), inducing, warm)
             if torch.isfinite(loss):
                 break
         else:
@@ -186,10 +195,10 @@ class GPDynamics(nn.Module):
             )
         with torch.no_grad():
             if inducing is not None:
-                self.inducing_points.copy_(covar.inducing_points)
-                covar = covar.base_kernel
-            self.covar_module.load_state_dict(covar.state_dict())
-            self.likelihood.load_state_dict(likelihood.state_dict())
+                self.inducing_points.copy_(inducing)
+            self.covar_module.base_kernel.raw_lengthscale.copy_(raw[:, None, :-2])
+            self.covar_module.raw_outputscale.copy_(raw[:, -2])
+            self.likelihood.noise_covar.raw_noise.copy_(raw[:, -1:])
             self._set_data(inputs, targets, stats)
         self._build_posterior()
         return self
@@ -221,20 +230,36 @@ class GPDynamics(nn.Module):
         shared_basis: bool = False,
         dtype: torch.dtype | None = None,
         generator: torch.Generator | None = None,
+        max_memory: int = DEFAULT_MAX_MEMORY,
     ) -> GPSamplePaths:
         """Draws ``num_paths`` function samples from the posterior by Matheron's rule (Eq. 7).
 
+        Memory is linear in ``P F D`` (:func:`~.pathwise.path_memory` gives it exactly): with
+        ``J = ceil(F / 2)`` frequencies, ``E = D + U`` inputs, ``S`` data (or inducing) points
+        and ``b`` bytes per number of ``dtype``, the paths hold ``b P D (J (E + 2) + S)`` bytes
+        (a shared basis: ``b (2 P D J + P D S)``); the draw peaks below that plus ``6 x 8 D S P``
+        bytes for the solve plus a fixed 96 MiB of scratch; evaluating them adds at most 64 MiB
+        whatever the number of rows. At ``P = 1000, F = 4096, D = 4, E = 5, N = 150`` and
+        float32: 221 MiB held, 345 MiB at the peak.
+
         Args:
             num_paths: ``P``.
-            num_features: random Fourier features per output and path.
+            num_features: random Fourier features per output and path, ``F`` (rounded up to
+                an even number: ``F / 2`` frequencies, each with a cosine and a sine).
             shared_basis: one frequency basis for all paths (faster, but the random-feature
                 error becomes a bias shared by all paths); default: one basis per path.
             dtype: dtype of the returned paths (default: the model's); the random features
                 at the data are evaluated in it, the solve stays in the model's dtype.
             generator: optional random generator, for reproducible draws.
+            max_memory: budget in bytes for the draw's peak (default 4 GiB).
 
         Returns:
             :class:`GPSamplePaths`, called as ``paths(observation, action, path_id)``.
+
+        Raises:
+            ValueError: if ``num_paths`` or ``num_features`` is not positive, or the draw would
+                need more than ``max_memory`` (raised before allocating; the message gives the
+                sizes and what to lower).
         """
         self._check_fitted()
         if num_paths < 1 or num_features < 1:
@@ -254,6 +279,7 @@ class GPDynamics(nn.Module):
             action_dim=self.action_dim,
             dtype=dtype,
             generator=generator,
+            max_memory=max_memory,
         )
         return paths
 
@@ -344,13 +370,42 @@ class GPDynamics(nn.Module):
     def _starting_points(self, inputs, x_mean, x_std, y_mean, y_std):
         """The warm start (after a first fit), then the default start, for L-BFGS."""
         if self.num_data > 0:
-            yield self._warm_start(x_mean, x_std, y_mean, y_std)
+            yield *self._warm_start(x_mean, x_std, y_mean, y_std), True
         covar, likelihood = self._initial_hyperparameters()
         covar, likelihood = covar.to(self.dtype), likelihood.to(self.dtype)
         inducing = None
         if self.num_inducing is not None:
             inducing = self._initial_inducing((inputs - x_mean) / x_std)
-        yield covar, likelihood, inducing
+        yield covar, likelihood, inducing, False
+
+    def _optimise(self, x, y, raw, inducing, warm):
+        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data."""
+        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+        num_data = x.shape[0]
+        subset = self.fit_subset_size
+        if inducing is not None:
+            subset = max(subset, 2 * self.num_inducing)
+        if num_data <= subset:
+            stages = [(num_data, self.max_iter)]
+        elif warm:
+            stages = [(num_data, self.refine_iter)]
+        else:
+            stages = [(subset, self.max_iter), (num_data, self.refine_iter)]
+        generator = torch.Generator().manual_seed(0)
+        for size, max_iter in stages:
+            options = {"max_iter": max_iter, "tolerance": self.fit_tolerance}
+            rows = torch.randperm(num_data, generator=generator)[:size].sort().values
+            x_s, y_s = (x, y) if size == num_data else (x[rows], y[:, rows])
+            if inducing is None:
+                objective = exact_objective(x_s, y_s, **floors)
+                (raw,), loss, _ = minimise(objective, [raw], **options)
+            else:
+                jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
+                objective = sparse_objective(x_s, y_s, jitter=jitter, **floors)
+                (raw, inducing), loss, _ = minimise(objective, [raw, inducing], **options)
+            if not torch.isfinite(loss):
+                break
+        return raw, inducing, loss
 
     def _warm_start(self, x_mean, x_std, y_mean, y_std):
         """Copies of the hyper-parameter modules, re-expressed in the new standardisation."""
@@ -417,6 +472,18 @@ class GPDynamics(nn.Module):
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, N={self.num_data}"
 
 
+def _raw(covar: gpytorch.kernels.ScaleKernel, likelihood) -> Tensor:
+    """The raw hyper-parameters as one ``(D, E + 2)`` tensor (see :mod:`._fitting`)."""
+    return torch.cat(
+        [
+            covar.base_kernel.raw_lengthscale.detach().squeeze(-2),
+            covar.raw_outputscale.detach().unsqueeze(-1),
+            likelihood.noise_covar.raw_noise.detach(),
+        ],
+        dim=-1,
+    )
+
+
 def _inside(value: Tensor, constraint: gpytorch.constraints.GreaterThan) -> Tensor:
     """``value`` moved just above the constraint's lower bound (kept in its own dtype)."""
     return value.clamp_min(float(constraint.lower_bound) * (1 + 1e-6) + 1e-12)
@@ -432,42 +499,3 @@ def _standardisation(
     else:
         shift, scale = torch.zeros_like(targets[0]), targets.pow(2).mean(0).sqrt()
     return inputs.mean(0), inputs.std(0).clamp_min(tiny), shift, scale.clamp_min(tiny)
-
-
-def _maximise_marginal_likelihood(model: _BatchGP, max_iter: int) -> Tensor:
-    """L-BFGS on the summed (per-datum) negative log marginal likelihood of all outputs.
-
-    A trial point of the line search where the kernel matrix is not positive definite (or not
-    finite) scores ``+inf``, so the search backs off instead of failing.
-
-    Returns:
-        The final loss; ``+inf`` or NaN if the optimisation ended at an invalid point.
-    """
-    likelihood = model.likelihood
-    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
-    model.train()
-    likelihood.train()
-    params = [p for p in mll.parameters() if p.requires_grad]
-    optimiser = torch.optim.LBFGS(
-        params, lr=1.0, max_iter=max_iter, history_size=20, line_search_fn="strong_wolfe"
-    )
-    x, y = model.train_inputs[0], model.train_targets
-
-    def loss_fn():
-        try:
-            return -mll(model(x), y).sum()
-        except (NanError, NotPSDError):
-            return torch.tensor(float("inf"), dtype=x.dtype)
-
-    def closure():
-        optimiser.zero_grad()
-        loss = loss_fn()
-        if loss.requires_grad:
-            loss.backward()
-        return loss
-
-    size = x.shape[-2] + 1
-    with gpytorch.settings.max_cholesky_size(size), gpytorch.settings.skip_posterior_variances():
-        optimiser.step(closure)
-        with torch.no_grad():
-            return loss_fn()

@@ -25,11 +25,25 @@ paths are drawn:
 A step is a gather of each path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2`` and two
 sums. With gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
 
-Frequencies are orthogonal random features (each row marginally standard normal, rows of a
-block orthogonal), which keeps the kernel estimate unbiased at lower variance. With
+The prior has ``J = ceil(F_req / 2)`` frequencies per output and path for ``num_features =
+F_req``, each with a cosine and a sine feature (Rahimi and Recht's paired form, whose kernel
+estimate ``(1 / J) sum_j cos(omega_j . (a - a'))`` has a lower variance than ``F_req`` features
+with random phases). With a basis per path, ``u cos(t) + v sin(t) = rho cos(t - psi)`` (``rho``
+Rayleigh, ``psi`` uniform) stores a pair as one cosine, so ``F = J`` columns; a shared basis keeps
+the ``F = 2 J`` columns ``cos`` and ``sin`` (phase ``-pi/2``) common to all paths. Frequencies are
+orthogonal random features (each row marginally standard normal, rows of a block orthogonal,
+by Gram-Schmidt), which keeps the kernel estimate unbiased at lower variance. With
 ``shared_basis=False`` (default) every path has its own frequencies, so the first two moments of
 the samples are exact in expectation; with ``shared_basis=True`` one basis serves all paths (a
 single GEMM per step, but the random-feature error becomes a bias shared by all paths).
+
+Memory, in bytes, with ``b`` bytes per number of the paths' dtype, ``b_s`` of the model's
+(:func:`path_memory`): the paths hold ``b (P D F (E + 2) + P D S)`` (plus ``O(D S E)``); a draw
+peaks below that plus ``6 b_s D S P`` (the solve for ``v``) plus a fixed scratch of at most
+``_DRAW_SCRATCH`` bytes (paths are drawn in chunks); an evaluation of ``B`` rows needs at most
+``_EVAL_SCRATCH`` bytes of scratch (rows are evaluated in chunks) besides its ``B (E + 1) D``
+outputs and Jacobian. :func:`draw_paths` refuses, before allocating, a draw whose peak exceeds
+its ``max_memory``.
 """
 
 from __future__ import annotations
@@ -40,7 +54,12 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-_CHUNK_ELEMENTS = 1 << 18  # 1 MiB of float32 features per chunk: cache-sized
+_DRAW_CHUNK = 1 << 21  # numbers per chunk of a draw: its scratch stays near 16 MiB
+_DRAW_SCRATCH = 96 << 20  # bytes: a bound on that scratch, the solve excluded (see path_memory)
+_EVAL_CHUNK = 1 << 23  # numbers per chunk of rows in an evaluation
+_EVAL_SCRATCH = 8 * _EVAL_CHUNK  # bytes
+_SOLVE_COPIES = 6  # (D, S, P) tensors alive in the solve for v: f(X), e, residual, solve, v, cast
+DEFAULT_MAX_MEMORY = 4 << 30  # bytes: the default budget of a draw
 _LOG2E = math.log2(math.e)  # exp(x) = exp2(x log2 e); torch's exp2 is the faster kernel
 
 
@@ -48,6 +67,12 @@ def orthogonal_gaussian(
     shape: tuple[int, ...], dim: int, *, generator: torch.Generator | None = None, **factory
 ) -> Tensor:
     """Orthogonal random features: rows marginally ``N(0, I)``, orthogonal within blocks.
+
+    Each block of ``dim`` rows is a Haar-distributed orthogonal matrix (Gram-Schmidt on the rows
+    of a standard normal matrix, twice for accuracy, vectorised over all blocks: a batched
+    LAPACK QR of that many tiny matrices was 50x slower) with its rows scaled by the norms of
+    that matrix's rows. Those norms are i.i.d. chi-distributed and independent of the rows'
+    directions, which alone determine the orthogonal matrix, so each row is exactly ``N(0, I)``.
 
     Args:
         shape: leading shape, the last entry being the number of rows ``F``.
@@ -57,15 +82,27 @@ def orthogonal_gaussian(
 
     Returns:
         ``(*shape, E)``.
+
+    Examples:
+        >>> omega = orthogonal_gaussian((3, 10), 4, dtype=torch.float64)
+        >>> omega.shape
+        torch.Size([3, 10, 4])
+        >>> block = omega[0, :4] / omega[0, :4].norm(dim=-1, keepdim=True)
+        >>> torch.allclose(block @ block.T, torch.eye(4, dtype=torch.float64))
+        True
     """
     *lead, rows = shape
     blocks = -(-rows // dim)
     gaussian = torch.randn(*lead, blocks, dim, dim, generator=generator, **factory)
-    q, r = torch.linalg.qr(gaussian)
-    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1)).unsqueeze(-2)  # Haar-distributed
-    norms = torch.randn(*lead, blocks, dim, dim, generator=generator, **factory).norm(dim=-1)
-    rows_ = (q.transpose(-1, -2) * norms.unsqueeze(-1)).reshape(*lead, blocks * dim, dim)
-    return rows_[..., :rows, :]
+    norms = torch.linalg.vecdot(gaussian, gaussian).sqrt_().unsqueeze(-1)
+    basis: list[Tensor] = []
+    for row in (gaussian / norms).unbind(-2):
+        for _ in range(2):  # "twice is enough" (Giraud et al.) for a rank-deficient-ish block
+            for q in basis:
+                row = row - torch.linalg.vecdot(row, q).unsqueeze(-1) * q
+        basis.append(row * torch.linalg.vecdot(row, row).rsqrt().unsqueeze(-1))
+    q = torch.stack(basis, dim=-2)
+    return (q * norms).reshape(*lead, blocks * dim, dim)[..., :rows, :]
 
 
 class _PathEvaluation(torch.autograd.Function):
@@ -74,18 +111,26 @@ class _PathEvaluation(torch.autograd.Function):
     Only ``z`` receives a gradient. When it needs one, the forward also forms the transposed
     Jacobian ``(d delta / d z)^T`` ``(B, E, D)`` from the tensors it already holds and keeps
     only that, so the backward is one small batched product and a step saves ``B E D`` numbers
-    (autograd would keep the distances, the exponentials and the products).
+    (autograd would keep the distances, the exponentials and the products). Rows are evaluated
+    in chunks of ``paths.rows_per_chunk``, so the gathered bases stay within ``_EVAL_SCRATCH``.
     """
 
     @staticmethod
     def forward(ctx, z, path_id, paths):
         with_jacobian = ctx.needs_input_grad[0]
         z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]
-        prior, minus_prior_jac = paths._prior(z_aug, path_id, with_jacobian)
-        update, update_jac = paths._update(z_aug, path_id, with_jacobian)
+        deltas, jacobians = [], []
+        step = paths.rows_per_chunk
+        for start in range(0, max(z.shape[0], 1), step):
+            z_rows, id_rows = z_aug[start : start + step], path_id[start : start + step]
+            prior, minus_prior_jac = paths._prior(z_rows, id_rows, with_jacobian)
+            update, update_jac = paths._update(z_rows, id_rows, with_jacobian)
+            deltas.append(prior.add_(update.t()).add_(paths.target_mean))
+            if with_jacobian:
+                jacobians.append(update_jac.permute(1, 2, 0).sub_(minus_prior_jac))  # (B, E, D)
         if with_jacobian:
-            ctx.save_for_backward(update_jac.permute(1, 2, 0).sub_(minus_prior_jac))  # (B, E, D)
-        return prior.add_(update.t()).add_(paths.target_mean)
+            ctx.save_for_backward(_cat(jacobians))
+        return _cat(deltas)
 
     @staticmethod
     @once_differentiable
@@ -106,9 +151,9 @@ class GPSamplePaths(nn.Module):
         input_shift: ``input_mean * input_scale``, ``(D, E)``.
         support: data or inducing inputs in normalised units, ``(D, S, E)``.
         update_weights: ``target_std * sigma_f^2 * v``, ``(D, P, S)``.
-        frequencies: raw-input frequencies, ``(P, E, D * F)``, or ``(1, E, D * F)`` if shared.
-        phases: ``(P, D * F)`` (or ``(1, D * F)``).
-        prior_weights: ``target_std * sqrt(2 sigma_f^2 / F) * w``, ``(P, D * F)``.
+        basis: raw-input frequencies over a row of phases, ``(P, E + 1, D * F)``, or
+            ``(1, E + 1, D * F)`` if shared.
+        prior_weights: ``target_std * amplitude * w``, ``(P, D, F)``.
         target_mean: ``(D,)``.
         action_dim: ``U``.
     """
@@ -120,8 +165,7 @@ class GPSamplePaths(nn.Module):
         input_shift: Tensor,
         support: Tensor,
         update_weights: Tensor,
-        frequencies: Tensor,
-        phases: Tensor,
+        basis: Tensor,
         prior_weights: Tensor,
         target_mean: Tensor,
         action_dim: int,
@@ -130,8 +174,8 @@ class GPSamplePaths(nn.Module):
         self.obs_dim = target_mean.shape[0]
         self.action_dim = action_dim
         self.num_paths = update_weights.shape[1]
-        self.num_features = prior_weights.shape[-1] // self.obs_dim
-        self.shared_basis = frequencies.shape[0] == 1 and self.num_paths > 1
+        self.num_features = prior_weights.shape[-1]
+        self.shared_basis = basis.shape[0] == 1 and self.num_paths > 1
         support_t = support.transpose(-1, -2)
         half_sq = 0.5 * support.pow(2).sum(-1).unsqueeze(-2)  # (D, 1, S)
         exponent_rows = [support_t, 0.5 - half_sq, torch.full_like(half_sq, -0.5)]
@@ -141,11 +185,14 @@ class GPSamplePaths(nn.Module):
             ("support_t", support_t),
             ("support_aug", _LOG2E * torch.cat(exponent_rows, dim=-2)),
             ("update_weights", update_weights),
-            ("basis", torch.cat([frequencies, phases.unsqueeze(-2)], dim=-2)),
-            ("prior_weights", prior_weights.unflatten(-1, (self.obs_dim, -1))),
+            ("basis", basis),
+            ("prior_weights", prior_weights),
             ("target_mean", target_mean),
         ):
             self.register_buffer(name, value.contiguous())
+        dim, num_support = support.shape[-1], support.shape[-2]
+        per_row = self.obs_dim * (self.num_features * (dim + 4) + 2 * num_support)
+        self.rows_per_chunk = max(1, _EVAL_CHUNK // per_row)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -238,6 +285,58 @@ class GPSamplePaths(nn.Module):
             )
 
 
+def path_memory(
+    *,
+    num_paths: int,
+    num_features: int,
+    num_outputs: int,
+    num_inputs: int,
+    num_support: int,
+    shared_basis: bool,
+    dtype: torch.dtype,
+    solve_dtype: torch.dtype,
+) -> tuple[int, int]:
+    """Bytes held by drawn paths and the peak bytes of drawing them (an upper bound).
+
+    With ``P`` paths, ``J = ceil(num_features / 2)``, ``D`` outputs, ``E`` inputs, ``S``
+    support points, ``b`` bytes per number of ``dtype`` and ``b_s`` of ``solve_dtype``:
+
+    * held: ``b (P D J (E + 2) + P D S)`` with a basis per path, ``b (2 D J (E + 1) + 2 P D J +
+      P D S)`` with a shared one, plus ``b D (S (2 E + 2) + 2 E + 3)`` for the support;
+    * peak of the draw: held ``+ 6 b_s D S P`` (the solve for the update weights)
+      ``+ _DRAW_SCRATCH`` (96 MiB, the fixed scratch of the chunked draw).
+
+    Args:
+        num_paths: ``P``.
+        num_features: ``num_features`` as passed to :func:`draw_paths`.
+        num_outputs: ``D``.
+        num_inputs: ``E``.
+        num_support: ``S`` (data or inducing points).
+        shared_basis: one frequency basis for all paths.
+        dtype: the paths' dtype.
+        solve_dtype: the posterior's dtype.
+
+    Returns:
+        ``(held, peak)`` in bytes.
+
+    Examples:
+        >>> held, peak = path_memory(num_paths=1000, num_features=4096, num_outputs=4,
+        ...     num_inputs=5, num_support=150, shared_basis=False, dtype=torch.float32,
+        ...     solve_dtype=torch.float64)
+        >>> round(held / 2**20), round(peak / 2**20)
+        (221, 345)
+    """
+    p, d, e, s = num_paths, num_outputs, num_inputs, num_support
+    j = -(-num_features // 2)
+    b, b_s = dtype.itemsize, solve_dtype.itemsize
+    if shared_basis:
+        numbers = 2 * d * j * (e + 1) + 2 * p * d * j
+    else:
+        numbers = p * d * j * (e + 2)
+    held = b * (numbers + p * d * s + d * s * (2 * e + 2) + d * (2 * e + 3))
+    return held, held + _SOLVE_COPIES * b_s * d * s * p + _DRAW_SCRATCH
+
+
 def draw_paths(
     *,
     posterior: nn.Module,
@@ -252,14 +351,17 @@ def draw_paths(
     action_dim: int,
     dtype: torch.dtype | None = None,
     generator: torch.Generator | None = None,
+    max_memory: int = DEFAULT_MAX_MEMORY,
 ) -> GPSamplePaths:
     """Draws ``num_paths`` posterior function samples (Eq. 7).
 
     The random numbers are drawn and the update weights solved in the posterior's dtype; the
-    prior at the support points (``P S F`` cosines per output, most of a draw's cost) is
-    evaluated in the paths' ``dtype``. For the exact GP its rounding error ``delta`` reaches a
-    path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm below 1, so float32
-    draws stay at float32 accuracy (tested against float64 draws of the same random numbers).
+    prior at the support points (``P S J`` cosines per output, most of a draw's cost) is
+    evaluated in the paths' ``dtype``, in chunks of paths. For the exact GP its rounding error
+    ``delta`` reaches a path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm
+    below 1, so float32 draws stay at float32 accuracy (tested against float64 draws of the
+    same random numbers). The chunks depend on the sizes only, so a draw with a given
+    ``generator`` state is the same whatever the dtype.
 
     Args:
         posterior: an :class:`~.posterior.ExactPosterior` or :class:`~.posterior.SparsePosterior`.
@@ -269,66 +371,113 @@ def draw_paths(
         target_mean: ``(D,)``.
         target_std: ``(D,)``.
         num_paths: ``P``.
-        num_features: random Fourier features per output and path, ``F``.
+        num_features: random Fourier features per output and path (rounded up to an even
+            number: ``J = ceil(num_features / 2)`` frequencies, each a cosine and a sine).
         shared_basis: one frequency basis for all paths instead of one per path.
         action_dim: ``U``.
         dtype: dtype of the returned paths (default: the posterior's).
         generator: optional random generator.
+        max_memory: budget in bytes for the draw's peak (:func:`path_memory`).
 
     Returns:
         The sampled paths.
+
+    Raises:
+        ValueError: if the draw's peak would exceed ``max_memory``, before allocating.
     """
     support = posterior.support  # (D, S, E), already divided by the length-scales
     num_out, num_support, dim = support.shape
-    factory = {"dtype": support.dtype, "device": support.device}
-    num_bases = 1 if shared_basis else num_paths
-    omega = orthogonal_gaussian(
-        (num_bases, num_out, num_features), dim, generator=generator, **factory
+    solve_dtype = support.dtype
+    dtype = solve_dtype if dtype is None else dtype
+    held, peak = path_memory(
+        num_paths=num_paths,
+        num_features=num_features,
+        num_outputs=num_out,
+        num_inputs=dim,
+        num_support=num_support,
+        shared_basis=shared_basis,
+        dtype=dtype,
+        solve_dtype=solve_dtype,
     )
-    phase = (
-        2 * math.pi * torch.rand(num_bases, num_out, num_features, generator=generator, **factory)
-    )
-    weights = torch.randn(num_paths, num_out, num_features, generator=generator, **factory)
-    amplitude = (2.0 * posterior.outputscale / num_features).sqrt()  # (D,)
-
-    dtype = support.dtype if dtype is None else dtype
-    features = (t.to(dtype) for t in (support, omega, phase, weights, amplitude))
-    prior_at_support = _prior_at(*features).to(support.dtype)  # (D, S, P)
-    noise = torch.randn(num_out, num_support, num_paths, generator=generator, **factory)
-    v = posterior.update_weights(prior_at_support, noise)  # (D, S, P)
-
+    if peak > max_memory:
+        raise ValueError(
+            f"sample_paths(num_paths={num_paths}, num_features={num_features}) would need "
+            f"{peak / 2**20:.0f} MiB ({held / 2**20:.0f} MiB held by the paths; D={num_out} "
+            f"outputs, E={dim} inputs, S={num_support} support points, {dtype}), over "
+            f"max_memory={max_memory / 2**20:.0f} MiB. Lower num_paths or num_features, draw "
+            "float32 paths (dtype=torch.float32) or a shared basis (shared_basis=True), or raise "
+            "max_memory."
+        )
+    factory = {"dtype": solve_dtype, "device": support.device}
+    num_freq = -(-num_features // 2)
+    amplitude = (posterior.outputscale / num_freq).sqrt()  # (D,)
     input_scale = 1.0 / (input_std * lengthscale)  # (D, E)
     input_shift = input_mean * input_scale
-    frequencies = omega * input_scale[None, :, None, :]  # (P, D, F, E) on raw inputs
-    phase = phase - (omega * input_shift[None, :, None, :]).sum(-1)
+    support_one = nn.functional.pad(support, (0, 1), value=1.0).to(dtype)  # (D, S, E + 1)
+    prior_at_support = support.new_empty(num_paths, num_out, num_support)
+
+    def raw_basis(omega: Tensor, phase: Tensor) -> Tensor:
+        """``[omega^T; b]`` on the raw inputs ``[z, 1]``, ``(p, E + 1, D * F)`` in ``dtype``."""
+        freq = (omega * input_scale[None, :, None, :]).permute(0, 3, 1, 2)  # (p, E, D, F)
+        shift = phase - (omega * input_shift[None, :, None, :]).sum(-1)  # (p, D, F)
+        return torch.cat([freq, shift.unsqueeze(1)], dim=1).flatten(2).to(dtype)
+
+    if shared_basis:  # cosines and sines of J frequencies, common to all paths
+        omega = orthogonal_gaussian((1, num_out, num_freq), dim, generator=generator, **factory)
+        omega = omega.repeat(1, 1, 2, 1)  # (1, D, 2 J, E)
+        phase = torch.zeros(1, num_out, 2 * num_freq, **factory)
+        phase[..., num_freq:] = -math.pi / 2  # cos(t - pi / 2) = sin(t)
+        basis = raw_basis(omega, phase)
+        normalised = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)[0]
+        features = torch.bmm(support_one, normalised.to(dtype)).cos_()  # (D, S, 2 J)
+        prior_weights = torch.empty(num_paths, num_out, 2 * num_freq, dtype=dtype)
+        chunk = max(1, _DRAW_CHUNK // (num_out * (2 * num_freq + num_support)))
+        for sl in _slices(num_paths, chunk):
+            w = torch.randn(
+                sl.stop - sl.start, num_out, 2 * num_freq, generator=generator, **factory
+            )
+            at = torch.bmm(features, w.to(dtype).permute(1, 2, 0))  # (D, S, p)
+            prior_at_support[sl] = amplitude[:, None] * at.permute(2, 0, 1)
+            prior_weights[sl] = w * (target_std * amplitude)[:, None]
+    else:  # per path: one cosine of Rayleigh amplitude and uniform phase per frequency
+        basis = torch.empty(num_paths, dim + 1, num_out * num_freq, dtype=dtype)
+        prior_weights = torch.empty(num_paths, num_out, num_freq, dtype=dtype)
+        outer = max(1, _DRAW_CHUNK // (num_out * num_freq * 4 * dim))  # Gram-Schmidt's scratch
+        inner = max(1, _DRAW_CHUNK // (num_out * num_freq * num_support))  # the features'
+        for sl in _slices(num_paths, outer):
+            size = (sl.stop - sl.start, num_out, num_freq)
+            omega = orthogonal_gaussian(size, dim, generator=generator, **factory)
+            cos_sin = torch.randn(2, *size, generator=generator, **factory)
+            rho = torch.hypot(cos_sin[0], cos_sin[1])
+            phase = torch.atan2(-cos_sin[1], cos_sin[0])
+            basis[sl] = raw_basis(omega, phase)
+            prior_weights[sl] = rho * (target_std * amplitude)[:, None]
+            normalised = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)
+            normalised, rho = normalised.to(dtype), rho.to(dtype).unsqueeze(-1)
+            for part in _slices(size[0], inner):
+                features = torch.matmul(support_one, normalised[part]).cos_()  # (p, D, S, J)
+                at = torch.matmul(features, rho[part]).squeeze(-1)  # (p, D, S)
+                prior_at_support[sl][part] = amplitude[:, None] * at
+    noise = torch.randn(num_out, num_support, num_paths, generator=generator, **factory)
+    v = posterior.update_weights(prior_at_support.permute(1, 2, 0), noise)  # (D, S, P)
+    del prior_at_support, noise
+    update_weights = v.permute(0, 2, 1) * (target_std * posterior.outputscale)[:, None, None]
+    del v
     return GPSamplePaths(
-        input_scale=input_scale,
-        input_shift=input_shift,
-        support=support,
-        update_weights=v.permute(0, 2, 1) * (target_std * posterior.outputscale)[:, None, None],
-        frequencies=frequencies.permute(0, 3, 1, 2).flatten(2),
-        phases=phase.flatten(1),
-        prior_weights=(weights * (target_std * amplitude)[:, None]).flatten(1),
-        target_mean=target_mean,
+        input_scale=input_scale.to(dtype),
+        input_shift=input_shift.to(dtype),
+        support=support.to(dtype),
+        update_weights=update_weights.to(dtype),
+        basis=basis,
+        prior_weights=prior_weights,
+        target_mean=target_mean.to(dtype),
         action_dim=action_dim,
-    ).to(dtype)
+    )
 
 
-def _prior_at(support: Tensor, omega: Tensor, phase: Tensor, weights: Tensor, amplitude: Tensor):
-    """Prior paths at the support points, ``(D, S, P)``, without ``P x S x F`` in memory.
+def _slices(total: int, step: int) -> list[slice]:
+    return [slice(start, min(start + step, total)) for start in range(0, total, step)]
 
-    The phases ride in the GEMM as a last row of ``[omega^T; b]`` against ``[X, 1]``.
-    """
-    support_one = nn.functional.pad(support, (0, 1), value=1.0)  # (D, S, E + 1)
-    basis = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)  # (., D, E + 1, F)
-    if omega.shape[0] == 1:  # one basis: a single GEMM per output
-        features = torch.bmm(support_one, basis[0]).cos_()
-        return amplitude[:, None, None] * torch.bmm(features, weights.permute(1, 2, 0))
-    num_paths, num_out, num_features, _ = omega.shape
-    chunk = max(1, _CHUNK_ELEMENTS // (num_out * support.shape[1] * num_features))
-    parts = []
-    for start in range(0, num_paths, chunk):
-        sl = slice(start, start + chunk)
-        features = torch.matmul(support_one, basis[sl]).cos_()  # (p, D, S, F)
-        parts.append(torch.matmul(features, weights[sl].unsqueeze(-1)).squeeze(-1))  # (p, D, S)
-    return amplitude[:, None, None] * torch.cat(parts).permute(1, 2, 0)
+
+def _cat(parts: list[Tensor]) -> Tensor:
+    return parts[0] if len(parts) == 1 else torch.cat(parts)

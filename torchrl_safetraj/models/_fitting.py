@@ -1,0 +1,189 @@
+"""Maximum marginal likelihood for ``D`` independent GPs with ARD RBF kernels (Eq. 4).
+
+The ``D`` outputs are one batch: one batched kernel, one batched Cholesky factorisation per
+evaluation, and one L-BFGS run on the sum of the per-datum losses (the sum is separable, so its
+optimum is every output's optimum).
+
+==========================================  ================================================
+paper / Titsias [21]                        here
+==========================================  ================================================
+Eq. 4  ``log p(y | X, theta)``              :func:`exact_objective`, with the analytic gradient
+                                            ``1/2 tr((K^{-1} - a a^T) dK / d theta)``
+collapsed bound ``log N(y | 0, Q + s^2 I)`` :func:`sparse_objective` (autograd), with ``Q =
+``- tr(K - Q) / (2 s^2)``                   K_xz K_zz^{-1} K_zx``
+==========================================  ================================================
+
+The hyper-parameters travel as one raw tensor ``(D, E + 2)``: ``E`` raw length-scales, the raw
+signal variance and the raw noise variance, mapped to their values by gpytorch's softplus
+constraints (so the fitted modules' state dicts are gpytorch's). The kernel's exponent is
+clamped at ``-600`` (``exp(-600) ~ 1e-261``): far-apart inputs then never produce subnormal
+floats, which made fits about 20x slower on these CPUs.
+
+A fit from scratch first optimises on a random subset of at most ``subset_size`` points, an
+evaluation ``(N / subset_size)^3`` times cheaper, then refines on all the data from there; a
+warm start refines directly. L-BFGS stops when the loss changes by less than ``tolerance``
+per datum and output, or after ``max_iter`` iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch.nn.functional import softplus
+
+_MIN_EXPONENT = -600.0
+
+
+def _squared_distance(a: Tensor) -> Tensor:
+    a2 = a.pow(2).sum(-1)
+    return (a2.unsqueeze(-1) + a2.unsqueeze(-2) - 2.0 * a @ a.transpose(-1, -2)).clamp_min_(0.0)
+
+
+def _values(raw: Tensor, lengthscale_floor: float, noise_floor: float):
+    """Length-scales ``(D, E)``, signal and noise variances ``(D,)`` from the raw tensor."""
+    return (
+        softplus(raw[:, :-2]) + lengthscale_floor,
+        softplus(raw[:, -2]),
+        softplus(raw[:, -1]) + noise_floor,
+    )
+
+
+def exact_objective(
+    x: Tensor, y: Tensor, *, lengthscale_floor: float, noise_floor: float
+) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+    """The exact GP's negative log marginal likelihood per datum, summed over outputs.
+
+    Args:
+        x: standardised inputs, ``(N, E)``.
+        y: standardised targets, ``(D, N)``.
+        lengthscale_floor: lower bound of the length-scales.
+        noise_floor: lower bound of the noise variances.
+
+    Returns:
+        ``raw (D, E + 2) -> (loss, d loss / d raw)``, ``+inf`` (and a zero gradient) where a
+        kernel matrix is not positive definite. The constant ``log 2 pi / 2`` is left out.
+    """
+    num_data = x.shape[0]
+    y_col = y.unsqueeze(-1)
+
+    def objective(raw: Tensor) -> tuple[Tensor, Tensor]:
+        lengthscale, outputscale, noise = _values(raw, lengthscale_floor, noise_floor)
+        a = x / lengthscale.unsqueeze(1)  # (D, N, E)
+        corr = _squared_distance(a).mul_(-0.5).clamp_min_(_MIN_EXPONENT).exp_()  # R
+        gram = corr * outputscale[:, None, None]
+        gram.diagonal(dim1=-2, dim2=-1).add_(noise.unsqueeze(-1))
+        chol, info = torch.linalg.cholesky_ex(gram)
+        if bool(info.any()):
+            return torch.tensor(float("inf"), dtype=x.dtype), torch.zeros_like(raw)
+        alpha = torch.cholesky_solve(y_col, chol)  # (D, N, 1)
+        log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum()
+        loss = (0.5 * (y_col * alpha).sum() + log_det) / num_data
+        # d loss / d theta = tr(W dK / d theta) / (2 N), W = K^{-1} - alpha alpha^T
+        weights = torch.cholesky_inverse(chol).sub_(alpha * alpha.transpose(-1, -2))
+        grad_noise = weights.diagonal(dim1=-2, dim2=-1).sum(-1)
+        m = weights.mul_(corr)  # W * R
+        grad_scale = m.sum((-1, -2))
+        row_sums = m.sum(-1, keepdim=True)  # (D, N, 1)
+        # sum_ij M_ij (a_ie - a_je)^2 = 2 sum_i a_ie^2 (M 1)_i - 2 a_e^T M a_e; dK / dl = s R d^2 / l
+        spread = 2.0 * (a.pow(2) * row_sums).sum(-2) - 2.0 * (a * (m @ a)).sum(-2)  # (D, E)
+        grad_lengthscale = outputscale.unsqueeze(-1) * spread / lengthscale
+        grad = torch.cat(
+            [grad_lengthscale, grad_scale.unsqueeze(-1), grad_noise.unsqueeze(-1)], dim=-1
+        )
+        return loss, grad.mul_(torch.sigmoid(raw)).div_(2.0 * num_data)
+
+    return objective
+
+
+def sparse_objective(
+    x: Tensor, y: Tensor, *, lengthscale_floor: float, noise_floor: float, jitter: float
+) -> Callable[[Tensor, Tensor], tuple[Tensor, Tensor, Tensor]]:
+    """Minus Titsias' collapsed evidence lower bound per datum, summed over outputs.
+
+    Args:
+        x: standardised inputs, ``(N, E)``.
+        y: standardised targets, ``(D, N)``.
+        lengthscale_floor: lower bound of the length-scales.
+        noise_floor: lower bound of the noise variances.
+        jitter: diagonal added to ``K_zz``.
+
+    Returns:
+        ``(raw (D, E + 2), inducing (D, M, E)) -> (loss, d loss / d raw, d loss / d inducing)``
+        (``+inf`` and zero gradients where a factorisation fails). The constant is left out.
+    """
+    num_data = x.shape[0]
+
+    def objective(raw: Tensor, inducing: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        raw, inducing = raw.detach().requires_grad_(), inducing.detach().requires_grad_()
+        with torch.enable_grad():
+            lengthscale, outputscale, noise = _values(raw, lengthscale_floor, noise_floor)
+            scale = lengthscale.unsqueeze(1)
+            a, z = x / scale, inducing / scale
+            eye = torch.eye(z.shape[-2], dtype=x.dtype, device=x.device)
+            k_zz = _cross(z, z) * outputscale[:, None, None] + jitter * eye
+            chol_zz, info_zz = torch.linalg.cholesky_ex(k_zz)
+            noise_std = noise.sqrt()[:, None, None]
+            k_zx = _cross(z, a) * outputscale[:, None, None]
+            proj = torch.linalg.solve_triangular(chol_zz, k_zx, upper=False) / noise_std
+            chol_b, info_b = torch.linalg.cholesky_ex(eye + proj @ proj.transpose(-1, -2))
+            if bool(info_zz.any() or info_b.any()):
+                return torch.tensor(float("inf"), dtype=x.dtype), *map(
+                    torch.zeros_like, (raw, inducing)
+                )
+            c = torch.linalg.solve_triangular(chol_b, proj @ y.unsqueeze(-1), upper=False)
+            quad = (y.pow(2).sum(-1) / noise - c.pow(2).sum((-1, -2)) / noise).sum()
+            log_det = (
+                chol_b.diagonal(dim1=-2, dim2=-1).log().sum() + 0.5 * num_data * noise.log().sum()
+            )
+            trace = (num_data * outputscale / noise).sum() - proj.pow(2).sum()
+            loss = (0.5 * quad + log_det + 0.5 * trace) / num_data
+            grad_raw, grad_inducing = torch.autograd.grad(loss, (raw, inducing))
+        return loss.detach(), grad_raw, grad_inducing
+
+    return objective
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """``exp(-|a - b|^2 / 2)`` on pre-scaled inputs, ``(D, n, m)`` (differentiable)."""
+    a2, b2 = a.pow(2).sum(-1).unsqueeze(-1), b.pow(2).sum(-1).unsqueeze(-2)
+    sq = (a2 + b2 - 2.0 * a @ b.transpose(-1, -2)).clamp_min(0.0)
+    return torch.exp((-0.5 * sq).clamp_min(_MIN_EXPONENT))
+
+
+def minimise(
+    objective: Callable[..., tuple[Tensor, ...]],
+    params: list[Tensor],
+    *,
+    max_iter: int,
+    tolerance: float,
+) -> tuple[list[Tensor], Tensor, int]:
+    """L-BFGS with a strong-Wolfe line search on ``objective(*params) -> (loss, *grads)``.
+
+    Returns:
+        The optimised parameters (new tensors), the final loss (``+inf`` or NaN if the run ended
+        at an invalid point) and the number of objective evaluations.
+    """
+    leaves = [p.detach().clone().requires_grad_() for p in params]
+    optimiser = torch.optim.LBFGS(
+        leaves,
+        lr=1.0,
+        max_iter=max_iter,
+        history_size=20,
+        line_search_fn="strong_wolfe",
+        tolerance_change=tolerance,
+        tolerance_grad=1e-7,
+    )
+    count = [0]
+
+    def closure():
+        count[0] += 1
+        loss, *grads = objective(*(leaf.detach() for leaf in leaves))
+        for leaf, grad in zip(leaves, grads, strict=True):
+            leaf.grad = grad
+        return loss
+
+    optimiser.step(closure)
+    final, *_ = objective(*(leaf.detach() for leaf in leaves))
+    return [leaf.detach() for leaf in leaves], final, count[0] + 1
