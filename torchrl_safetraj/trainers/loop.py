@@ -224,6 +224,15 @@ class UpdateProgress(TrainerHookBase):
         stats: the update's statistics.
         refit: the :class:`~.hooks.ModelRefit` hook (start states, start time).
         stepper: the :class:`~.hooks.PolicyStepper`.
+
+    Examples:
+        >>> state = RunState(random_episodes=1, episodes=2)
+        >>> state.episodes_done = 1  # the random episode is in: the first update is due
+        >>> update = UpdateProgress(state=state, stats=UpdateStats(), refit=None, stepper=None)
+        >>> update.pending
+        True
+        >>> update.start(); update.finish(); update.pending
+        False
     """
 
     def __init__(self, *, state: RunState, stats: UpdateStats, refit: ModelRefit, stepper):
@@ -263,6 +272,9 @@ class UpdateProgress(TrainerHookBase):
         self.finished_after = int(state_dict["finished_after"])
         self.running = False
         self.resumed = dict(state_dict) if state_dict["running"] else None
+
+    def register(self, trainer: Trainer, name: str = "update_progress") -> None:
+        trainer.register_module(name, self)
 
 
 class Run:
@@ -360,7 +372,7 @@ class Run:
         )
         self.refit.register(trainer)
         self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, stepper=stepper)
-        trainer.register_module("update_progress", self.update)
+        self.update.register(trainer)
         self.lr_decay.register(trainer)
         self.reward_width = None
         if config.reward_width_start is not None:
