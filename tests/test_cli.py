@@ -258,7 +258,7 @@ def test_help_gives_each_default_once():
     helps = {action.dest: action.help for action in train._actions}
     assert all((text or "").count("(default:") <= 1 for text in helps.values()), helps
     assert helps["horizon"].endswith("(default: the task's horizon)")
-    assert helps["threads"].endswith("(default: all cores this process may use)")
+    assert helps["threads"].endswith("(default: $OMP_NUM_THREADS, else all cores)")
     assert helps["logger"].endswith("one of wandb, tensorboard, csv (default: 'wandb')")
 
 

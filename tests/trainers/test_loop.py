@@ -393,12 +393,17 @@ def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, t
     session.run.unlock()
 
 
-def test_threads_set_torchs_thread_count(tmp_path):
+def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):
     before = torch.get_num_threads()
+    cores = len(os.sched_getaffinity(0))
     try:
-        for threads, expected in ((None, loop.available_cores()), (1, 1)):
-            config = tiny_config(tmp_path / str(threads), threads=threads)
+        for threads, omp, expected in ((None, None, cores), (None, "1", 1), (2, "1", 2)):
+            if omp is None:
+                monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+            else:
+                monkeypatch.setenv("OMP_NUM_THREADS", omp)
+            config = tiny_config(tmp_path / f"{threads}-{omp}", threads=threads)
             Run(config, RunDir.create(config.run_dir, config)).run.unlock()
-            assert torch.get_num_threads() == expected
+            assert torch.get_num_threads() == expected == loop.run_threads(threads)
     finally:
         torch.set_num_threads(before)

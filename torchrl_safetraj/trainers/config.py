@@ -99,7 +99,7 @@ class TrainConfig:
     video: bool = True  #: record a GIF of an evaluation episode after every policy update.
     progress: bool = True  #: show progress bars over episodes and policy steps.
     logger: str = "wandb"  #: "wandb" (in the --wandb mode), "tensorboard" or "csv".
-    threads: int | None = None  #: torch threads (default: all cores this process may use).
+    threads: int | None = None  #: torch threads (default: $OMP_NUM_THREADS, else all cores).
     checkpoint_interval: float = 180.0  #: seconds between checkpoints inside a policy update.
 
     @property

@@ -191,8 +191,13 @@ def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModul
     return task, actor
 
 
-def available_cores() -> int:
-    """CPU cores this process may run on (the default of ``TrainConfig.threads``)."""
+def run_threads(threads: int | None) -> int:
+    """The torch thread count of a run: ``threads``; if ``None``, ``$OMP_NUM_THREADS`` when
+    set (a Ray worker's share, say), else every core this process may run on."""
+    if threads is not None:
+        return threads
+    if os.environ.get("OMP_NUM_THREADS", "").isdigit():
+        return int(os.environ["OMP_NUM_THREADS"])
     if hasattr(os, "sched_getaffinity"):
         return len(os.sched_getaffinity(0))
     return os.cpu_count() or 1
@@ -309,7 +314,7 @@ class Run:
         eval_episodes: int = EVAL_EPISODES,
     ) -> None:
         run.lock()
-        torch.set_num_threads(config.threads or available_cores())
+        torch.set_num_threads(run_threads(config.threads))
         self.config = config
         self.run = run
         self.eval_episodes = eval_episodes
@@ -590,7 +595,7 @@ __all__ = [
     "Experiment",
     "Run",
     "UpdateProgress",
-    "available_cores",
+    "run_threads",
     "build",
     "load_policy",
     "make_actor",
