@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -55,8 +55,8 @@ def test_step_matches_closed_form_and_rewards_next_state(env, box_task):
     start = env.reset(TensorDict(observation=x0, batch_size=[P]))
     start["action"] = torch.tensor([[1.0], [0.0], [-1.0]], dtype=torch.float64)
     out = env.step(start)["next"]
-    # draw 1 was used on reset: offsets OFFSETS[1]
-    x1 = x0[:, :1] + 0.1 * x0[:, 1:] + 0.1
+    # the first reset made the first draw: offsets OFFSETS[0]
+    x1 = x0[:, :1] + 0.1 * x0[:, 1:] + OFFSETS[0][:, :1]
     v1 = x0[:, 1:] + 0.1 * start["action"]
     expected = torch.cat([x1, v1], -1)
     torch.testing.assert_close(out["observation"], expected)
@@ -125,10 +125,47 @@ def test_transformed_reset_keeps_callers_start_states(env, box_task):
 def test_fixed_paths_when_not_resampling(make_linear_gp, box_task):
     gp = make_linear_gp(OFFSETS)
     env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P, resample_on_reset=False)
-    assert gp.draws == 1  # drawn once at construction
+    assert gp.draws == 0  # lazily: nothing is drawn in the constructor
     env.reset()
     env.reset()
+    assert gp.draws == 1  # drawn once, at the first reset
+    env.resample()
+    env.reset()
+    assert gp.draws == 2
+
+
+def test_paths_are_drawn_at_the_first_reset_once(make_linear_gp, box_task):
+    gp = make_linear_gp(OFFSETS)
+    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    assert gp.draws == 0 and env.world_model.paths is None
+    env.reset()
+    assert gp.draws == 1  # the lazy draw and resample_on_reset are one draw
+    env.reset()
+    assert gp.draws == 2
+
+
+def test_a_step_before_any_reset_draws_the_paths(make_linear_gp, box_task):
+    gp = make_linear_gp(OFFSETS)
+    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    td = TensorDict(
+        observation=torch.zeros(P, 2, dtype=torch.float64),
+        path_id=torch.arange(P),
+        action=torch.zeros(P, 1, dtype=torch.float64),
+        batch_size=[P],
+    )
+    nxt = env.step(td)["next", "observation"]
     assert gp.draws == 1
+    torch.testing.assert_close(nxt, OFFSETS[0])  # draw 0: x = 0, u = 0 moves by the offset
+
+
+def test_built_around_an_unfitted_model(box_task):
+    from torchrl_safetraj.models.gp import GPDynamics
+
+    gp = GPDynamics(2, 1)  # not fitted: the constructor must not draw
+    env = PathwiseModelEnv(GPWorldModel(gp, dtype=torch.float32), task=box_task, num_paths=P)
+    assert env.dtype == torch.float32 and env.world_model.paths is None
+    with pytest.raises(RuntimeError, match=r"GPDynamics is not fitted yet"):
+        env.reset()  # the first draw, at the first reset
 
 
 def test_pool_resets_pick_distinct_functions_without_redrawing(make_linear_gp, box_task):
@@ -139,7 +176,7 @@ def test_pool_resets_pick_distinct_functions_without_redrawing(make_linear_gp, b
     env = PathwiseModelEnv(
         GPWorldModel(gp), task=box_task, num_paths=P, pool_size=Q, resample_on_reset=False
     )
-    assert gp.draws == 1 and env.state_spec["path_id"].space.n == Q
+    assert gp.draws == 0 and env.state_spec["path_id"].space.n == Q
     seen = set()
     for _ in range(20):
         start = env.reset(
@@ -177,11 +214,72 @@ def test_bad_start_shape_raises(env):
         env.reset(bad)
 
 
-def test_mismatched_task_raises(make_linear_gp, box_task):
-    wm = GPWorldModel(make_linear_gp(OFFSETS))
-    wm.gp.obs_dim = 4
-    with pytest.raises(ValueError, match="obs_dim=4 but task 'box' has obs_dim=2"):
-        PathwiseModelEnv(wm, task=box_task, num_paths=P)
+def test_model_of_another_task_raises_at_the_first_reset(box_task):
+    from tests.conftest import LinearGP
+
+    # a TEST MOCK fitted on a 4-D task: its paths cannot take the box task's 2-D states
+    gp = LinearGP(torch.eye(4).double(), torch.ones(4, 1).double(), [torch.zeros(P, 4).double()])
+    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    with pytest.raises(
+        ValueError,
+        match=r"failed on one row of the task's shapes \('observation' \(1, 2\), 'action' "
+        r"\(1, 1\), 'path_id' \(1,\)\): RuntimeError: .*task 'box' \(obs_dim=2, action_dim=1\)",
+    ):
+        env.reset()
+
+
+class _Writes(TensorDictModuleBase):
+    """TEST MOCK world model writing a fixed next observation (shape and dtype chosen)."""
+
+    def __init__(self, value: torch.Tensor, in_keys=("observation",), out_keys=None):
+        super().__init__()
+        self.in_keys = list(in_keys)
+        self.out_keys = [("next", "observation")] if out_keys is None else out_keys
+        self.register_buffer("value", value)
+
+    def forward(self, td):
+        td.set(self.out_keys[0], self.value.expand(*td.batch_size, *self.value.shape[1:]))
+        return td
+
+
+@pytest.mark.parametrize(
+    ("value", "dtype", "message"),
+    [
+        (torch.zeros(1, 3, dtype=torch.float64), None, r"shape \(1, 3\) and dtype torch.float64"),
+        (
+            torch.zeros(1, 2, dtype=torch.float64),
+            torch.float32,
+            r"shape \(1, 2\) and dtype torch.float64 .* in the env's dtype torch.float32",
+        ),
+    ],
+)
+def test_wrong_output_shape_or_dtype_raises_at_the_first_reset(box_task, value, dtype, message):
+    env = PathwiseModelEnv(_Writes(value), task=box_task, num_paths=P, dtype=dtype)
+    with pytest.raises(ValueError, match=r"wrote \('next', 'observation'\) of " + message):
+        env.reset()
+
+
+def test_world_model_keys_and_dtype_are_checked_at_construction(box_task):
+    value = torch.zeros(1, 2, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"reads \['obs_var'\], which the env does not provide"):
+        PathwiseModelEnv(
+            _Writes(value, in_keys=["observation", "obs_var"]), task=box_task, num_paths=P
+        )
+    with pytest.raises(ValueError, match=r"must write \('next', 'observation'\); its out_keys"):
+        PathwiseModelEnv(_Writes(value, out_keys=["next_obs"]), task=box_task, num_paths=P)
+    with pytest.raises(ValueError, match=r"must be a TensorDictModuleBase"):
+        PathwiseModelEnv(torch.nn.Linear(2, 2), task=box_task, num_paths=P)
+    stateless = TensorDictModule(
+        lambda o: o, in_keys=["observation"], out_keys=[("next", "observation")]
+    )
+    with pytest.raises(ValueError, match=r"cannot tell the dtype .* pass dtype="):
+        PathwiseModelEnv(stateless, task=box_task, num_paths=P)
+    with pytest.raises(
+        ValueError, match=r"dtype must be a floating-point torch.dtype, got torch.int64"
+    ):
+        PathwiseModelEnv(stateless, task=box_task, num_paths=P, dtype=torch.int64)
+    env = PathwiseModelEnv(stateless, task=box_task, num_paths=P, dtype=torch.float64)
+    check_env_specs(env)  # no resample(): the env draws nothing, the module is a function
 
 
 def test_bad_num_paths_raises(make_linear_gp, box_task):
@@ -245,3 +343,87 @@ def test_real_gp_paths_differ_from_the_same_start(real_gp, box_task):
     torch.testing.assert_close(
         final.mean(0), torch.tensor([x, v], dtype=torch.float64), atol=0.05, rtol=0
     )
+
+
+# -- the world-model contract (docs/components.md) -------------------------------------
+def docs_drift_model() -> type:
+    """The ``DriftModel`` class of docs/components.md, executed from the page itself: a
+    world model written only from the docs (no attribute or base class of ours)."""
+    import re
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[2] / "docs" / "components.md").read_text()
+    (block,) = [b for b in re.findall(r"```python\n(.*?)```", page, re.S) if "DriftModel" in b]
+    namespace: dict = {}
+    exec(compile(block, "docs/components.md", "exec"), namespace)
+    return namespace["DriftModel"]
+
+
+def gentle_actor() -> TensorDictModule:
+    """An RBF policy with |u| <= 0.01: it moves x by at most 0.002 per step."""
+    from torchrl_safetraj.modules.rbf import RBFPolicy
+
+    torch.manual_seed(0)
+    policy = RBFPolicy(2, 1, num_centers=4, low=-0.01, high=0.01).double()
+    return TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+
+
+def test_docs_model_through_env_rejection_and_loss(box_task):
+    from torchrl_safetraj.objectives.pilco import PILCOLoss
+
+    model = docs_drift_model()(2)
+    base = PathwiseModelEnv(model, task=box_task, num_paths=4, resample_on_reset=False)
+    env = TransformedEnv(base, SafetyRejection(box_task.violation))
+    check_env_specs(env)
+    assert env.dtype == torch.float64  # from the model's buffer
+    assert model.drift.shape == (4, 2)  # the env called resample(pool_size)
+    # rows 1 and 3 drift out of the box (x = +-0.15 t: violated from t = 4), 0 and 2 stay in
+    model.drift = torch.tensor([[0.0, 0.0], [0.15, 0.0], [0.0, 0.0], [-0.15, 0.0]]).double()
+    actor = gentle_actor()
+    loss = PILCOLoss(actor, env, horizon=10, mode="rejection")
+    rollouts = []
+    rollout = loss._rollout
+    loss._rollout = lambda start: rollouts.append(rollout(start)) or rollouts[-1]
+    out = loss(TensorDict(observation=torch.zeros(4, 2, dtype=torch.float64), batch_size=[4]))
+    (traj,) = rollouts
+    violated = traj["next", "violated"][:, -1, 0]
+    assert violated.tolist() == [False, True, False, True]
+    assert not traj["next", "violated"][:, 2].any() and traj["next", "violated"][[1, 3], 3].all()
+    # the estimate is the mean return of exactly the two kept rows, recomputed from their states
+    kept_returns = box_task.total_reward(traj["next", "observation"][[0, 2]]).sum((-2, -1))
+    torch.testing.assert_close(out["expected_return"], kept_returns.mean())
+    assert float(out["num_kept"]) == 2.0 and float(out["frac_rejected"]) == 0.5
+    out["loss_objective"].backward()
+    grads = torch.cat([p.grad.flatten() for p in actor.parameters()])
+    assert grads.abs().max() > 1e-6  # the policy learns through the user's model
+
+
+def test_torchrl_sequential_mlp_with_joined_inputs_trains_a_policy(box_task):
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_safetraj.objectives.pilco import PILCOLoss
+
+    torch.manual_seed(0)
+    join = TensorDictModule(
+        lambda o, a: torch.cat([o, a], -1), ["observation", "action"], ["obs_action"]
+    )
+    mlp = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2))
+    wm = TensorDictSequential(
+        join, TensorDictModule(mlp.double(), ["obs_action"], [("next", "observation")])
+    )
+    env = TransformedEnv(
+        PathwiseModelEnv(wm, task=box_task, num_paths=3), SafetyRejection(box_task.violation)
+    )
+    check_env_specs(env)
+    actor = gentle_actor()
+    out = PILCOLoss(actor, env, horizon=5, mode="penalty")()
+    out["loss_objective"].backward()
+    assert all(p.grad is not None and p.grad.abs().max() > 0 for p in actor.parameters())
+
+
+def test_torchrls_moment_matching_gp_world_model_is_refused_naming_its_keys(box_task):
+    pytest.importorskip("botorch")
+    from torchrl.modules.models import GPWorldModel as TorchRLGPWorldModel
+
+    with pytest.raises(ValueError, match=r"reads \[\('action', 'mean'\), .*which the env does"):
+        PathwiseModelEnv(TorchRLGPWorldModel(obs_dim=2, action_dim=1), task=box_task, num_paths=P)

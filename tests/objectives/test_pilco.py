@@ -202,7 +202,7 @@ def test_all_rejected_retries_then_skips_with_no_gradient(
     draws = gp.draws
     with pytest.warns(RuntimeWarning, match="after 3 resample attempts; skipping this update"):
         out = loss()
-    assert gp.draws - draws == (4 if resample_on_reset else 3)
+    assert gp.draws - draws == 4  # the first reset draws (the env draws lazily), then 3 redraws
     assert float(out["resample_attempts"]) == 3.0
     assert float(out["num_kept"]) == 0.0 and float(out["frac_rejected"]) == 1.0
     assert not any(torch.isnan(v).any() for v in out.values())
@@ -213,9 +213,9 @@ def test_all_rejected_retries_then_skips_with_no_gradient(
 
 def test_resampling_finds_safe_paths(make_linear_gp, box_task):
     unsafe, safe = drift(0.6, -0.6), drift(0.0, 0.0)
-    gp = make_linear_gp([unsafe, unsafe, unsafe, safe])  # draw 0 at construction
+    gp = make_linear_gp([unsafe, unsafe, safe])  # draw 0 at the first reset
     loss = PILCOLoss(make_actor(), make_env(gp, box_task), horizon=T)
-    out = loss()  # draws 1 and 2 are rejected, draw 3 is safe
+    out = loss()  # draws 0 and 1 are rejected, draw 2 is safe
     assert float(out["resample_attempts"]) == 2.0
     assert float(out["num_kept"]) == 2.0
     out["loss_objective"].backward()

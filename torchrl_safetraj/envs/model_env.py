@@ -1,4 +1,4 @@
-"""The imagined environment: ``P`` GP function samples rolled out as a TorchRL env.
+"""The imagined environment: ``P`` function samples of a world model rolled out as a TorchRL env.
 
 =====================  ========================================================
 symbol (paper)         here
@@ -6,7 +6,8 @@ symbol (paper)         here
 :math:`P`              ``num_paths``, the batch size of the env
 :math:`x_{i,0}`        reset: ``p(x_0)`` draws (``task.initial_distribution``) or
                        the caller's ``"observation"``
-:math:`x_{i,t+1}`      ``world_model`` on path ``path_id = i`` (Eq. 7)
+:math:`x_{i,t+1}`      ``world_model`` on path ``path_id = i`` (Eq. 7): any module of
+                       the world-model contract (docs/components.md)
 :math:`R(x_{i,t+1})`   ``("next", "reward")``: ``r + c`` with the penalty, else ``r``
                        (Sec. IV-B, IV-C); summed over ``t`` and averaged over ``i``
                        it is the Monte-Carlo return of Eq. 8
@@ -25,24 +26,34 @@ from contextlib import contextmanager
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import unravel_key
+from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.base import NEXT_OBSERVATION, module_dtype
 from torchrl_safetraj.tasks.base import Task
 
 
 class PathwiseModelEnv(ModelBasedEnvBase):
-    """A batch of ``P`` imagined trajectories, row ``i`` following GP function sample ``i``.
+    """A batch of ``P`` imagined trajectories, row ``i`` following function sample ``i``.
 
     Args:
-        world_model: a :class:`~torchrl_safetraj.models.world_model.GPWorldModel`
-            (or a module with the same ``in_keys``/``out_keys``, ``dtype`` and
-            ``resample(num_paths)``). Its dtype is the dtype of every spec.
+        world_model: any ``TensorDictModuleBase`` whose ``in_keys`` are among
+            ``"observation"`` ``(P, D)``, ``"action"`` ``(P, U)`` and ``"path_id"`` ``(P,)``
+            int64 and whose ``out_keys`` include ``("next", "observation")`` ``(P, D)``. If it
+            has a ``resample(num_paths)`` method, the env calls it with ``pool_size`` to draw
+            fresh functions (:meth:`resample`); nothing else is required. E.g. a
+            :class:`~torchrl_safetraj.models.world_model.PathwiseWorldModel` of the GP or of
+            the ensemble (docs/components.md, "The world-model contract").
 
     Keyword Args:
         task: the task; gives the action bounds, ``p(x_0)``, the reward and the penalty.
         num_paths: ``P``, the batch size.
+        dtype: the dtype of every spec and of the pipeline; default: the world model's
+            ``dtype`` attribute if it has one, else that of its first floating-point parameter
+            or buffer.
         include_penalty: reward ``r + c`` (default) or ``r``. :class:`PILCOLoss` overrides
             this for the duration of its rollouts only, via :meth:`penalty`.
         reward_width: the width ``r`` is scored with; ``None`` (default) is the task's
@@ -58,6 +69,12 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             rollout it serves (docs/benchmarks.md).
         device: the env's device.
 
+    Paths are drawn lazily: at the first full reset (or the first step, if that comes
+    first), never in the constructor, so the env can be built around a model that is not
+    fitted yet. At the first reset the env also evaluates the world model on one row of the
+    task's shapes and raises a ``ValueError`` naming the key and the shapes if it does not
+    write ``("next", "observation")`` ``(1, D)`` in the env's dtype.
+
     Beside TorchRL's ``ImaginedEnv`` (moment matching, reward always 0), this env rolls out
     sampled functions and scores them with the task.
 
@@ -68,7 +85,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_safetraj.models import GPDynamics
+        >>> from torchrl_safetraj.models import GPDynamics, GPWorldModel
         >>> from torchrl_safetraj.tasks import get_task
         >>> _ = torch.manual_seed(0)
         >>> obs = 0.1 * torch.randn(40, 4, dtype=torch.float64)
@@ -87,17 +104,18 @@ class PathwiseModelEnv(ModelBasedEnvBase):
 
     def __init__(
         self,
-        world_model: GPWorldModel,
+        world_model: TensorDictModuleBase,
         *,
         task: Task,
         num_paths: int,
+        dtype: torch.dtype | None = None,
         include_penalty: bool = True,
         reward_width: float | None = None,
         resample_on_reset: bool = True,
         pool_size: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
-        if not isinstance(num_paths, int) or num_paths < 1:
+        if isinstance(num_paths, bool) or not isinstance(num_paths, int) or num_paths < 1:
             raise ValueError(
                 f"PathwiseModelEnv: num_paths must be a positive int, got {num_paths!r}."
             )
@@ -107,14 +125,8 @@ class PathwiseModelEnv(ModelBasedEnvBase):
                 f"PathwiseModelEnv: pool_size must be an int >= num_paths ({num_paths}), got "
                 f"{pool_size!r}; it is the number of functions each draw holds."
             )
-        gp = getattr(world_model, "gp", None)
-        for name in ("obs_dim", "action_dim"):
-            if gp is not None and getattr(gp, name) != getattr(task, name):
-                raise ValueError(
-                    f"PathwiseModelEnv: the world model's GP has {name}={getattr(gp, name)} "
-                    f"but task {task.name!r} has {name}={getattr(task, name)}; fit the GP on "
-                    "this task's data."
-                )
+        _check_keys(world_model)
+        dtype = _pipeline_dtype(world_model, dtype)
         super().__init__(world_model, device=device, batch_size=torch.Size([num_paths]))
         self.task = task
         self.num_paths = num_paths
@@ -122,9 +134,10 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         self.include_penalty = include_penalty
         self.reward_width = reward_width
         self.resample_on_reset = resample_on_reset
-        self._make_specs(world_model.dtype)
-        if world_model.mode == "sample" and world_model.num_paths != pool_size:
-            self.resample()  # a step before the first reset needs the paths already
+        self._dtype = dtype
+        self._drawn = False  # paths are drawn at the first reset (or step)
+        self._checked = False  # the one-row check of the world model's output
+        self._make_specs(dtype)
 
     def _make_specs(self, dtype: torch.dtype) -> None:
         P, D, U = self.num_paths, self.task.obs_dim, self.task.action_dim
@@ -164,12 +177,16 @@ class PathwiseModelEnv(ModelBasedEnvBase):
 
     @property
     def dtype(self) -> torch.dtype:
-        """The pipeline dtype (the world model's)."""
-        return self.world_model.dtype
+        """The pipeline dtype (``dtype=`` or the world model's)."""
+        return self._dtype
 
     def resample(self) -> None:
-        """Draws ``pool_size`` fresh function samples for the world model."""
-        self.world_model.resample(self.pool_size)
+        """Draws ``pool_size`` fresh function samples: calls ``world_model.resample(pool_size)``
+        if the world model has that method (else the draw is the model's business)."""
+        resample = getattr(self.world_model, "resample", None)
+        if callable(resample):
+            resample(self.pool_size)
+        self._drawn = True
 
     @contextmanager
     def penalty(self, enabled: bool) -> Iterator[PathwiseModelEnv]:
@@ -197,8 +214,10 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         return self.task.reward(next_obs, width=self.reward_width)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._drawn:
+            self.resample()
         wm = self.world_model
-        next_obs = wm(tensordict.select(*wm.in_keys)).get(wm.out_keys[0])
+        next_obs = wm(tensordict.select(*wm.in_keys)).get(NEXT_OBSERVATION)
         done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=next_obs,
@@ -223,21 +242,103 @@ class PathwiseModelEnv(ModelBasedEnvBase):
                 "(then x0 ~ task.initial_distribution())."
             )
         partial = tensordict is not None and "_reset" in tensordict.keys()
-        if self.resample_on_reset and not partial:
+        if not partial and (self.resample_on_reset or not self._drawn):
             self.resample()
         if self.pool_size == P:
             path_id = torch.arange(P, device=self.device)
         else:
             path_id = torch.randperm(self.pool_size, device=self.device)[:P]
+        obs = obs.to(device=self.device, dtype=self.dtype)
+        if not self._checked:
+            self._check_one_row(obs[:1], path_id[:1])
         done = torch.zeros(P, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
-            observation=obs.to(device=self.device, dtype=self.dtype),
+            observation=obs,
             path_id=path_id,
             done=done,
             terminated=done.clone(),
             batch_size=[P],
             device=self.device,
         )
+
+    def _check_one_row(self, obs: torch.Tensor, path_id: torch.Tensor) -> None:
+        """Evaluates the world model on one row of the task's shapes (no grad) and raises
+        a ``ValueError`` naming the key and the shapes if its output does not fit."""
+        task, wm = self.task, self.world_model
+        low, high = self.action_spec.space.low[:1], self.action_spec.space.high[:1]
+        row = TensorDict(observation=obs, action=(low + high) / 2, path_id=path_id, batch_size=[1])
+        shapes = (
+            f"'observation' {tuple(obs.shape)}, 'action' {tuple(low.shape)}, 'path_id' "
+            f"{tuple(path_id.shape)}"
+        )
+        fix = (
+            f"build or fit the world model for task {task.name!r} (obs_dim={task.obs_dim}, "
+            f"action_dim={task.action_dim})"
+        )
+        try:
+            with torch.no_grad():
+                next_obs = wm(row.select(*wm.in_keys)).get(NEXT_OBSERVATION, None)
+        except Exception as err:
+            raise ValueError(
+                f"PathwiseModelEnv: the world model failed on one row of the task's shapes "
+                f"({shapes}): {type(err).__name__}: {err}; {fix}."
+            ) from err
+        if next_obs is None:
+            raise ValueError(
+                f"PathwiseModelEnv: the world model did not write {NEXT_OBSERVATION!r} for one "
+                f"row ({shapes}); it must, as its out_keys say."
+            )
+        if next_obs.shape != (1, task.obs_dim) or next_obs.dtype != self.dtype:
+            raise ValueError(
+                f"PathwiseModelEnv: the world model wrote {NEXT_OBSERVATION!r} of shape "
+                f"{tuple(next_obs.shape)} and dtype {next_obs.dtype} for one row ({shapes}); "
+                f"expected shape (1, {task.obs_dim}) in the env's dtype {self.dtype}. Either "
+                f"{fix}, or pass dtype= / cast the world model (.to(dtype))."
+            )
+        self._checked = True
+
+
+_ENV_KEYS = ("observation", "action", "path_id")
+
+
+def _check_keys(world_model: TensorDictModuleBase) -> None:
+    """Raises a ``ValueError`` unless ``world_model`` reads only keys the env provides and
+    writes ``("next", "observation")``."""
+    in_keys = getattr(world_model, "in_keys", None)
+    out_keys = getattr(world_model, "out_keys", None)
+    if not isinstance(world_model, nn.Module) or in_keys is None or out_keys is None:
+        raise ValueError(
+            "PathwiseModelEnv: world_model must be a TensorDictModuleBase (with in_keys and "
+            "out_keys) reading 'observation', 'action' and 'path_id' and writing "
+            f"('next', 'observation'), got {type(world_model).__name__}."
+        )
+    unknown = [key for key in in_keys if unravel_key(key) not in _ENV_KEYS]
+    if unknown:
+        raise ValueError(
+            f"PathwiseModelEnv: the world model reads {unknown}, which the env does not "
+            f"provide; its in_keys must be among {list(_ENV_KEYS)}, got {list(in_keys)}."
+        )
+    if NEXT_OBSERVATION not in [unravel_key(key) for key in out_keys]:
+        raise ValueError(
+            f"PathwiseModelEnv: the world model must write {NEXT_OBSERVATION!r}; its out_keys "
+            f"are {list(out_keys)}."
+        )
+
+
+def _pipeline_dtype(world_model: nn.Module, dtype: torch.dtype | None) -> torch.dtype:
+    if dtype is None:
+        dtype = module_dtype(world_model)
+        if dtype is None:
+            raise ValueError(
+                f"PathwiseModelEnv: cannot tell the dtype of the world model "
+                f"({type(world_model).__name__}): it has no dtype attribute and no "
+                "floating-point parameters or buffers; pass dtype=, e.g. dtype=torch.float64."
+            )
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(
+            f"PathwiseModelEnv: dtype must be a floating-point torch.dtype, got {dtype!r}."
+        )
+    return dtype
 
 
 __all__ = ["PathwiseModelEnv"]

@@ -1,16 +1,20 @@
-"""The world model of an imagined rollout: one GP function sample per batch row.
+"""The world model of an imagined rollout: one function sample of a dynamics model per row.
 
 =====================  ========================================================
 symbol (paper)         here
 =====================  ========================================================
-:math:`f_i`            path ``i`` of :attr:`GPWorldModel.paths` (Eq. 7, pathwise)
+:math:`f_i`            path ``i`` of :attr:`PathwiseWorldModel.paths` (Eq. 7, pathwise)
 :math:`x_{t+1}`        ``observation + f_{path_id}(observation, action)``
-                       (the GP models state deltas, Sec. V)
+                       (the models predict state deltas, Sec. V)
 =====================  ========================================================
 
 Each row of a batch carries a ``"path_id"`` and follows that function sample for the whole
 horizon, so a rollout keeps the time correlations of Eq. 7 and rows can be sub-batched or
 reordered freely (the sample is bound to the id, never to the row position).
+
+:class:`PathwiseWorldModel` wraps any :class:`~torchrl_safetraj.models.base.DynamicsModel`
+(the GP, the ensemble, a user's model); :class:`GPWorldModel` is the same with the GP's
+sampler options as keyword arguments.
 
 Reward is *not* part of this module: :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`
 computes it from the task on the next state, so the same world model serves the penalised
@@ -19,7 +23,7 @@ and the plain objective without being rebuilt.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -27,29 +31,31 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_safetraj.models.base import module_dtype
+
 _MODES = ("sample", "mean")
 
 
-class GPWorldModel(TensorDictModuleBase):
-    """Next state ``x + f(x, u)`` from a GP dynamics model, per row's function sample.
+class PathwiseWorldModel(TensorDictModuleBase):
+    """Next state ``x + f(x, u)`` from a dynamics model, per row's function sample.
 
     Args:
-        gp: a fitted dynamics model with ``obs_dim``, ``action_dim``, ``dtype``,
-            ``predict(obs, act) -> (mean, var)`` and ``sample_paths(P, *, num_features=...)``,
-            e.g. :class:`~torchrl_safetraj.models.gp.GPDynamics`.
+        model: a :class:`~torchrl_safetraj.models.base.DynamicsModel`: ``predict(obs, act)
+            -> (mean, var)`` of the delta and ``sample_paths(P, *, dtype=...)`` returning paths
+            called as ``paths(obs, act, path_id)`` (``fit`` is the trainer's business, not
+            this module's), e.g. :class:`~torchrl_safetraj.models.gp.GPDynamics` or
+            :class:`~torchrl_safetraj.models.ensemble.EnsembleDynamics`.
 
     Keyword Args:
         num_paths: if given, draws that many paths at construction (else call
             :meth:`resample`, which :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`
             does on reset).
         mode: ``"sample"`` (default) evaluates path ``path_id`` of the current draw;
-            ``"mean"`` uses the posterior mean of the delta (deterministic, for debugging
-            and evaluation; ``path_id`` is read but ignored).
-        num_features: random features per path, forwarded to ``gp.sample_paths``
-            (``None``: the GP's default).
-        shared_basis: forwarded to ``gp.sample_paths`` (one frequency basis for all paths).
-        dtype: the pipeline dtype (default: the GP's). Paths are drawn in it, and in
-            ``"mean"`` mode the GP's mean is cast to it.
+            ``"mean"`` uses the model's predictive mean of the delta (deterministic, for
+            debugging and evaluation; ``path_id`` is read but ignored).
+        dtype: the pipeline dtype (default: the model's). Paths are drawn in it, and in
+            ``"mean"`` mode the model's mean is cast to it.
+        sample_kwargs: extra keyword arguments for ``model.sample_paths``.
         in_keys: observation, action and path-id keys, default
             ``["observation", "action", "path_id"]``.
         out_keys: the next-observation key, default ``[("next", "observation")]``.
@@ -58,11 +64,128 @@ class GPWorldModel(TensorDictModuleBase):
     ``(*batch,)`` int64; writes the next observation ``(*batch, D)``. Differentiable in the
     observation and the action.
 
-    Not TorchRL's moment-matching ``torchrl.modules.models.GPWorldModel`` (a baseline that
-    propagates Gaussian beliefs); this one propagates function samples.
-
     The current draw is a submodule (``paths``), so it moves with ``.to()`` and is saved by
     ``state_dict()``; to load a saved draw, first :meth:`resample` the same number of paths.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_safetraj.models import EnsembleDynamics
+        >>> _ = torch.manual_seed(0)
+        >>> obs, act = torch.randn(64, 2), torch.randn(64, 1)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[64])
+        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.1 * act
+        >>> model = EnsembleDynamics(2, 1, hidden_sizes=(16,), max_epochs=5).fit(data)
+        >>> wm = PathwiseWorldModel(model, num_paths=4)
+        >>> td = TensorDict(observation=obs[:4], action=act[:4], path_id=torch.arange(4),
+        ...                 batch_size=[4])
+        >>> wm(td)["next", "observation"].shape
+        torch.Size([4, 2])
+        >>> again = wm(td.clone())["next", "observation"]  # a path is a fixed function
+        >>> bool((again == td["next", "observation"]).all())
+        True
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        num_paths: int | None = None,
+        mode: Literal["sample", "mean"] = "sample",
+        dtype: torch.dtype | None = None,
+        sample_kwargs: dict[str, Any] | None = None,
+        in_keys: list[NestedKey] | None = None,
+        out_keys: list[NestedKey] | None = None,
+    ) -> None:
+        super().__init__()
+        name = type(self).__name__
+        if mode not in _MODES:
+            raise ValueError(f"{name}: mode must be one of {_MODES}, got {mode!r}.")
+        missing = [m for m in ("predict", "sample_paths") if not callable(getattr(model, m, None))]
+        if missing:
+            raise ValueError(
+                f"{name}: the model must have predict(obs, act) and sample_paths(num_paths, "
+                f"dtype=...) (the DynamicsModel protocol); {type(model).__name__} has no "
+                f"{', '.join(missing)}."
+            )
+        in_keys = ["observation", "action", "path_id"] if in_keys is None else list(in_keys)
+        out_keys = [("next", "observation")] if out_keys is None else list(out_keys)
+        if len(in_keys) != 3 or len(out_keys) != 1:
+            raise ValueError(
+                f"{name}: in_keys must be [observation, action, path_id] and out_keys "
+                f"[next_observation], got in_keys={in_keys}, out_keys={out_keys}."
+            )
+        self.in_keys = in_keys
+        self.out_keys = out_keys
+        self.model = model
+        self.mode = mode
+        self.sample_kwargs = dict(sample_kwargs or {})
+        self._dtype = dtype
+        self.paths: nn.Module | None = None
+        if num_paths is not None:
+            self.resample(num_paths)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The one dtype of the imagined pipeline (the model's unless given)."""
+        return module_dtype(self.model) if self._dtype is None else self._dtype
+
+    @property
+    def num_paths(self) -> int | None:
+        """Number of paths in the current draw, ``None`` before the first :meth:`resample`."""
+        return None if self.paths is None else self.paths.num_paths
+
+    def resample(self, num_paths: int) -> nn.Module:
+        """Draws ``num_paths`` fresh function samples and returns them."""
+        if isinstance(num_paths, bool) or not isinstance(num_paths, int) or num_paths < 1:
+            raise ValueError(
+                f"{type(self).__name__}.resample: num_paths must be a positive int, got "
+                f"{num_paths!r}."
+            )
+        self.paths = self.model.sample_paths(num_paths, dtype=self.dtype, **self.sample_kwargs)
+        return self.paths
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs_key, action_key, path_key = self.in_keys
+        obs = tensordict.get(obs_key)
+        action = tensordict.get(action_key)
+        if self.mode == "mean":
+            delta = self.model.predict(obs, action)[0].to(obs.dtype)
+        else:
+            if self.paths is None:
+                raise RuntimeError(
+                    f"{type(self).__name__}: no function samples drawn yet; call "
+                    "resample(num_paths) (PathwiseModelEnv does so on reset)."
+                )
+            path_id = tensordict.get(path_key)
+            batch = obs.shape[:-1]
+            delta = self.paths(
+                obs.reshape(-1, obs.shape[-1]),
+                action.reshape(-1, action.shape[-1]),
+                path_id.reshape(-1),
+            ).reshape(*batch, -1)
+        tensordict.set(self.out_keys[0], obs + delta)
+        return tensordict
+
+
+class GPWorldModel(PathwiseWorldModel):
+    """:class:`PathwiseWorldModel` of a GP, with the GP sampler's options as arguments.
+
+    Args:
+        gp: a fitted GP dynamics model, e.g. :class:`~torchrl_safetraj.models.gp.GPDynamics`.
+
+    Keyword Args:
+        num_paths: see :class:`PathwiseWorldModel`.
+        mode: see :class:`PathwiseWorldModel`.
+        num_features: random features per path, forwarded to ``gp.sample_paths``
+            (``None``: the GP's default).
+        shared_basis: forwarded to ``gp.sample_paths`` (one frequency basis for all paths).
+        dtype: see :class:`PathwiseWorldModel`.
+        in_keys: see :class:`PathwiseWorldModel`.
+        out_keys: see :class:`PathwiseWorldModel`.
+
+    Not TorchRL's moment-matching ``torchrl.modules.models.GPWorldModel`` (a baseline that
+    propagates Gaussian beliefs); this one propagates function samples.
 
     Examples:
         >>> import torch
@@ -79,9 +202,6 @@ class GPWorldModel(TensorDictModuleBase):
         ...                 batch_size=[4])
         >>> wm(td)["next", "observation"].shape
         torch.Size([4, 2])
-        >>> again = wm(td.clone())["next", "observation"]  # a path is a fixed function
-        >>> bool((again == td["next", "observation"]).all())
-        True
     """
 
     def __init__(
@@ -96,70 +216,23 @@ class GPWorldModel(TensorDictModuleBase):
         in_keys: list[NestedKey] | None = None,
         out_keys: list[NestedKey] | None = None,
     ) -> None:
-        super().__init__()
-        if mode not in _MODES:
-            raise ValueError(f"GPWorldModel: mode must be one of {_MODES}, got {mode!r}.")
-        in_keys = ["observation", "action", "path_id"] if in_keys is None else list(in_keys)
-        out_keys = [("next", "observation")] if out_keys is None else list(out_keys)
-        if len(in_keys) != 3 or len(out_keys) != 1:
-            raise ValueError(
-                "GPWorldModel: in_keys must be [observation, action, path_id] and out_keys "
-                f"[next_observation], got in_keys={in_keys}, out_keys={out_keys}."
-            )
-        self.in_keys = in_keys
-        self.out_keys = out_keys
-        self.gp = gp
-        self.mode = mode
-        self.num_features = num_features
-        self.shared_basis = shared_basis
-        self._dtype = dtype
-        self.paths: nn.Module | None = None
-        if num_paths is not None:
-            self.resample(num_paths)
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """The one dtype of the imagined pipeline (the GP's unless given)."""
-        return self.gp.dtype if self._dtype is None else self._dtype
-
-    @property
-    def num_paths(self) -> int | None:
-        """Number of paths in the current draw, ``None`` before the first :meth:`resample`."""
-        return None if self.paths is None else self.paths.num_paths
-
-    def resample(self, num_paths: int) -> nn.Module:
-        """Draws ``num_paths`` fresh function samples and returns them."""
-        if not isinstance(num_paths, int) or num_paths < 1:
-            raise ValueError(
-                f"GPWorldModel.resample: num_paths must be a positive int, got {num_paths!r}."
-            )
-        kwargs = {} if self.num_features is None else {"num_features": self.num_features}
-        self.paths = self.gp.sample_paths(
-            num_paths, shared_basis=self.shared_basis, dtype=self.dtype, **kwargs
+        sample_kwargs: dict[str, Any] = {"shared_basis": shared_basis}
+        if num_features is not None:
+            sample_kwargs["num_features"] = num_features
+        super().__init__(
+            gp,
+            num_paths=num_paths,
+            mode=mode,
+            dtype=dtype,
+            sample_kwargs=sample_kwargs,
+            in_keys=in_keys,
+            out_keys=out_keys,
         )
-        return self.paths
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs_key, action_key, path_key = self.in_keys
-        obs = tensordict.get(obs_key)
-        action = tensordict.get(action_key)
-        if self.mode == "mean":
-            delta = self.gp.predict(obs, action)[0].to(obs.dtype)
-        else:
-            if self.paths is None:
-                raise RuntimeError(
-                    "GPWorldModel: no function samples drawn yet; call resample(num_paths) "
-                    "(PathwiseModelEnv does so on reset)."
-                )
-            path_id = tensordict.get(path_key)
-            batch = obs.shape[:-1]
-            delta = self.paths(
-                obs.reshape(-1, obs.shape[-1]),
-                action.reshape(-1, action.shape[-1]),
-                path_id.reshape(-1),
-            ).reshape(*batch, -1)
-        tensordict.set(self.out_keys[0], obs + delta)
-        return tensordict
+    @property
+    def gp(self) -> nn.Module:
+        """The GP dynamics model (the wrapped ``model``)."""
+        return self.model
 
 
-__all__ = ["GPWorldModel"]
+__all__ = ["GPWorldModel", "PathwiseWorldModel"]
