@@ -263,6 +263,7 @@ def test_a_run_killed_inside_the_first_update_resumes_from_its_checkpoint(tmp_pa
     assert [r["episode"] for r in rows] == [-1, 0]
     assert rows[1]["gp_fit_s"] == saved_update["gp_fit_s"]  # no second GP fit
     assert rows[1]["num_data"] == rows[0]["env_steps"]
+    assert not [p for p in run.path.iterdir() if "checkpoint-" in p.name]  # nothing left over
 
 
 class NaNObservations(Transform):

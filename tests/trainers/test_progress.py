@@ -50,6 +50,8 @@ def test_bars_count_episodes_and_policy_steps():
     assert "rejected=25%" in progress.steps.postfix
     progress.policy_step(loss_out(0.0, 0.0, 1.0))  # a skipped step: no estimate
     assert "J=nan" in progress.steps.postfix
+    progress.start_update(0.25, steps_done=1)  # an update resumed after its first step
+    assert progress.steps.n == 1 and progress.steps.total == 2
     progress.close()
     assert progress.episodes is None and progress.steps is None
 

@@ -474,7 +474,8 @@ class Run:
                 self.reward_width()
         self.update.start()
         if self.progress is not None:
-            self.progress.start_update(exp.state.update["gp_fit_s"])
+            gp_fit_s = exp.state.update["gp_fit_s"]
+            self.progress.start_update(gp_fit_s, steps_done=self.update.stats.steps)
 
     # -- hook callbacks ------------------------------------------------------------------
     def _check_episode(self, batch: TensorDictBase) -> None:

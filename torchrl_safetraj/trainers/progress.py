@@ -86,13 +86,15 @@ class Progress:
             violations=self.violations,
         )
 
-    def start_update(self, gp_fit_s: float) -> None:
-        """Opens the policy-step bar of one update."""
+    def start_update(self, gp_fit_s: float, *, steps_done: int = 0) -> None:
+        """Opens the policy-step bar of one update (``steps_done`` of them already run: an
+        update resumed from a checkpoint)."""
         if not self.bars:
             return
         self.close_update()
         self.steps = tqdm(
             total=self.policy_steps,
+            initial=steps_done,
             desc=f"policy (GP fit {gp_fit_s:.1f}s)",
             unit="step",
             position=1,

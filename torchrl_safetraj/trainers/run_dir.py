@@ -250,7 +250,8 @@ class RunDir:
 
         The checkpoint is written to a hidden folder beside the others with its
         ``files.json``, and only then renamed into place, so whenever the process is killed
-        ``checkpoint/`` or ``checkpoint.prev/`` is complete. (Its about 90 files are not
+        ``checkpoint/`` or ``checkpoint.prev/`` is complete; what a killed save left behind
+        is removed by the next one (the lock makes it ours). (Its about 90 files are not
         ``fsync``-ed one by one: on this project's machines that doubled the cost of a
         checkpoint; after a power cut the file list tells a damaged newest one.)
 
@@ -265,6 +266,8 @@ class RunDir:
             RunError: if the write fails (a full disk, say); the earlier checkpoints are
                 left as they were and nothing of the new one remains.
         """
+        for leftover in self.path.glob(".*checkpoint-*"):  # of a save that was killed
+            shutil.rmtree(leftover, ignore_errors=True)
         stage = self.path / f".checkpoint-new-{uuid.uuid4().hex[:8]}"
         tomb = self.path / f".checkpoint-old-{uuid.uuid4().hex[:8]}"
         try:
