@@ -363,6 +363,7 @@ class EnsembleDynamics(nn.Module):
                 {"params": [*self.biases, self.max_log_var, self.min_log_var]},
             ],
             lr=self.lr,
+            foreach=True,  # one fused update of all parameters, also on CPU
         )
         bootstrap = torch.randint(n, (M, n))
         best = torch.full((M,), math.inf, dtype=self.dtype)
