@@ -136,7 +136,7 @@ def test_sweep_figure_and_plot_of_the_sweep_folder(tiny_sweep, tmp_path, monkeyp
     assert [bar.get_height() for bar in bars] == expected
 
 
-def test_resume_of_a_finished_sweep_plans_nothing(tiny_sweep):
+def test_resume_of_a_finished_sweep_runs_nothing_unless_extended(tiny_sweep):
     out, _ = tiny_sweep
     options = {**TINY_OPTIONS, "video": False, "episodes": 1, "threads": 1}
     plan = plan_sweep(
@@ -144,6 +144,11 @@ def test_resume_of_a_finished_sweep_plans_nothing(tiny_sweep):
     )
     assert [item.action for item in plan] == ["done"] * 4
     assert [run_summary(item.config)["episodes"] for item in plan] == [1] * 4
+    options["episodes"] = 2  # a larger --episodes extends every run
+    plan = plan_sweep(
+        options, safety=["penalty", "none"], seeds=[0, 1], output_dir=str(out), resume=True
+    )
+    assert [item.action for item in plan] == ["resume"] * 4
 
 
 # -- a killed worker, then --resume ---------------------------------------------------------

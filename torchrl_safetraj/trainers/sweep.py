@@ -1,7 +1,7 @@
 """``safetraj sweep``: a grid of ``safetraj train`` runs (safety modes x seeds) as Ray tasks.
 
-Every run of the grid is one Ray task (one CPU, one torch thread) that runs exactly what
-``safetraj train`` runs, in the same run folder, so any run can be inspected, plotted,
+Every run of the grid is one Ray task (by default one CPU and one torch thread) that runs
+exactly what ``safetraj train`` runs, in the same run folder, so any run can be inspected, plotted,
 evaluated or resumed alone. By default ``ray.init()`` starts a local Ray on this machine (as
 many runs at once as there are cores); an address (``"auto"``, ``"HOST:PORT"``) joins an
 existing cluster instead, whose nodes must see the output folder (a shared file system) and
@@ -18,8 +18,8 @@ have this package installed.
 
 A run that fails (an exception, a killed worker) is reported and the others go on; ``--resume``
 then re-runs only the unfinished runs, each from its last checkpoint (a killed run loses at
-most the episode and update in progress). Ray is an optional dependency (``pip install
-"torchrl-safetraj[sweep]"``): only :func:`connect` imports it.
+most what it did since its newest checkpoint). Ray is an optional dependency (``pip install
+"torchrl-safetraj[sweep]"``), imported by :func:`connect` and nothing before it.
 """
 
 from __future__ import annotations
@@ -34,8 +34,6 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-
-import yaml
 
 from torchrl_safetraj.trainers.config import SAFETY_MODES, TrainConfig
 from torchrl_safetraj.trainers.run_dir import RunDir
@@ -251,8 +249,8 @@ def _action(config: TrainConfig, *, resume: bool) -> str:
     from torchrl_safetraj.cli import RESUMABLE
 
     run = RunDir(config.run_dir)
-    if not run.path.is_dir() or not any(run.path.iterdir()):
-        RunDir.check_new(run.path)  # a folder can be made there
+    if not run.path.is_dir() or all(p.name == ".lock" for p in run.path.iterdir()):
+        RunDir.check_new(run.path)  # a folder can be made there (a lone .lock is no run)
         return "start"
     if not resume:
         raise ValueError(
@@ -266,28 +264,16 @@ def _action(config: TrainConfig, *, resume: bool) -> str:
                 f"run folder {run.path} was trained with {name}={getattr(saved, name)!r}, got "
                 f"{value!r}; resume a sweep with the options it started with."
             )
-    try:
-        RunDir.open(run.path)
-    except ValueError:  # no checkpoint: killed before its first one
+    if not run.has_checkpoint():  # killed before its first checkpoint
         return "restart"
-    return "done" if _finished(run, config) else "resume"
-
-
-def _finished(run: RunDir, config: TrainConfig) -> bool:
-    """Whether ``run``'s newest checkpoint holds all its episodes (only its run counters
-    are loaded; ``False`` where they cannot be: resuming a finished run does nothing)."""
-    from torchrl.checkpoint import Checkpoint
-
-    from torchrl_safetraj.trainers.hooks import RunState
-
-    state = RunState(random_episodes=config.random_episodes, episodes=config.episodes)
-    try:
-        Checkpoint(**{"trainer_module.run_state": state}).load(
-            run.checkpoint_path, components=["trainer_module.run_state"]
+    done = run.episodes_done()
+    if done - config.random_episodes > config.episodes:
+        raise ValueError(
+            f"run folder {run.path} has already run {done - config.random_episodes} policy "
+            f"episodes; --episodes must be at least that (more extends the runs), got "
+            f"{config.episodes}."
         )
-    except (OSError, KeyError, RuntimeError, ValueError):
-        return False
-    return state.episodes_done >= state.total_episodes
+    return "done" if done >= config.random_episodes + config.episodes else "resume"
 
 
 # -- running --------------------------------------------------------------------------------
@@ -325,28 +311,29 @@ def train_run(config: dict, action: str) -> dict:
     Args:
         config: the run's resolved ``TrainConfig`` as a dict.
         action: the :class:`PlannedRun` action, ``"start"``, ``"restart"`` or ``"resume"``.
-            A restarted or resumed folder gets this config's resumable options
-            (``--wandb``, ``--video``, ``--progress``) in its ``config.yaml``.
+            A resumed folder gets this config's resumable options (``--episodes``,
+            ``--wandb``, ``--threads``, ...) in its ``config.yaml``, as with
+            ``safetraj train --resume``.
 
     Returns:
         The run's :func:`run_summary`.
     """
     import torch
 
+    from torchrl_safetraj.cli import prepare_train
     from torchrl_safetraj.trainers.loop import Run
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     resolved = TrainConfig.from_dict(config).resolve()
     torch.set_num_threads(resolved.threads)
-    if action == "start":
-        run = RunDir.create(resolved.run_dir, resolved)
-    else:
-        run = RunDir.open(resolved.run_dir, need_checkpoint=action == "resume")
-        if action == "restart":
-            run.truncate_metrics(0)  # the rows of a first episode never checkpointed
-        if run.read_config() != resolved:
-            with open(run.config_path, "w") as f:
-                yaml.safe_dump(resolved.to_dict(), f, sort_keys=False)
+    if action == "restart":  # safetraj train has no way to start a folder again
+        run = RunDir.open(resolved.run_dir, need_checkpoint=False)
+        run.lock()
+        run.truncate_metrics(0)  # the rows of episodes never checkpointed
+        run.write_config(resolved)
+    else:  # what safetraj train [--resume RUN_DIR] does: validate, lock, create or open
+        resume = None if action == "start" else Path(resolved.run_dir)
+        resolved, run, _ = prepare_train(argparse.Namespace(config=None, resume=resume, **config))
     Run(resolved, run, resume=action == "resume").train()
     return run_summary(resolved)
 
