@@ -355,8 +355,10 @@ def draw_paths(
 ) -> GPSamplePaths:
     """Draws ``num_paths`` posterior function samples (Eq. 7).
 
-    The random numbers are drawn and the update weights solved in the posterior's dtype; the
-    prior at the support points (``P S J`` cosines per output, most of a draw's cost) is
+    The random features' numbers are drawn in float32 (``torch.randn`` is 4x slower in float64
+    on CPU, and their rounding has no statistical effect) and used in the posterior's dtype, as
+    are the observation-noise draws and the solve for the update weights; the prior at the
+    support points (``P S J`` cosines per output, most of a draw's cost) is
     evaluated in the paths' ``dtype``, in chunks of paths. For the exact GP its rounding error
     ``delta`` reaches a path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm
     below 1, so float32 draws stay at float32 accuracy (tested against float64 draws of the
@@ -409,6 +411,7 @@ def draw_paths(
             "max_memory."
         )
     factory = {"dtype": solve_dtype, "device": support.device}
+    draws = {"dtype": torch.float32, "device": support.device}  # 4x faster than float64 randn
     num_freq = -(-num_features // 2)
     amplitude = (posterior.outputscale / num_freq).sqrt()  # (D,)
     input_scale = 1.0 / (input_std * lengthscale)  # (D, E)
@@ -423,7 +426,8 @@ def draw_paths(
         return torch.cat([freq, shift.unsqueeze(1)], dim=1).flatten(2).to(dtype)
 
     if shared_basis:  # cosines and sines of J frequencies, common to all paths
-        omega = orthogonal_gaussian((1, num_out, num_freq), dim, generator=generator, **factory)
+        omega = orthogonal_gaussian((1, num_out, num_freq), dim, generator=generator, **draws)
+        omega = omega.to(solve_dtype)
         omega = omega.repeat(1, 1, 2, 1)  # (1, D, 2 J, E)
         phase = torch.zeros(1, num_out, 2 * num_freq, **factory)
         phase[..., num_freq:] = -math.pi / 2  # cos(t - pi / 2) = sin(t)
@@ -433,9 +437,8 @@ def draw_paths(
         prior_weights = torch.empty(num_paths, num_out, 2 * num_freq, dtype=dtype)
         chunk = max(1, _DRAW_CHUNK // (num_out * (2 * num_freq + num_support)))
         for sl in _slices(num_paths, chunk):
-            w = torch.randn(
-                sl.stop - sl.start, num_out, 2 * num_freq, generator=generator, **factory
-            )
+            size = (sl.stop - sl.start, num_out, 2 * num_freq)
+            w = torch.randn(size, generator=generator, **draws).to(solve_dtype)
             at = torch.bmm(features, w.to(dtype).permute(1, 2, 0))  # (D, S, p)
             prior_at_support[sl] = amplitude[:, None] * at.permute(2, 0, 1)
             prior_weights[sl] = w * (target_std * amplitude)[:, None]
@@ -446,8 +449,8 @@ def draw_paths(
         inner = max(1, _DRAW_CHUNK // (num_out * num_freq * num_support))  # the features'
         for sl in _slices(num_paths, outer):
             size = (sl.stop - sl.start, num_out, num_freq)
-            omega = orthogonal_gaussian(size, dim, generator=generator, **factory)
-            cos_sin = torch.randn(2, *size, generator=generator, **factory)
+            omega = orthogonal_gaussian(size, dim, generator=generator, **draws).to(solve_dtype)
+            cos_sin = torch.randn(2, *size, generator=generator, **draws).to(solve_dtype)
             rho = torch.hypot(cos_sin[0], cos_sin[1])
             phase = torch.atan2(-cos_sin[1], cos_sin[0])
             basis[sl] = raw_basis(omega, phase)
