@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
 
 F64 = torch.float64
 
@@ -113,3 +113,59 @@ def test_errors(exact_gp):
         GPWorldModel(exact_gp, in_keys=["observation", "action"])
     with pytest.raises(RuntimeError, match=r"call resample\(num_paths\)"):
         GPWorldModel(exact_gp)(batch((4,)))
+
+
+# -- PathwiseWorldModel: any DynamicsModel ------------------------------------------------
+class _Recorder(torch.nn.Module):
+    """TEST MOCK dynamics model: records sample_paths' arguments; paths add ``path_id``."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("scale", torch.ones((), dtype=F64))
+        self.calls = []
+
+    def predict(self, obs, act):
+        return 2 * obs, torch.ones_like(obs)
+
+    def sample_paths(self, num_paths, **kwargs):
+        self.calls.append((num_paths, kwargs))
+
+        class Paths(torch.nn.Module):
+            num_paths = 0
+
+            def forward(self, obs, act, path_id):
+                return path_id[:, None].to(obs.dtype).expand_as(obs)
+
+        paths = Paths()
+        paths.num_paths = num_paths
+        return paths
+
+
+def test_pathwise_world_model_wraps_any_dynamics_model():
+    model = _Recorder()
+    wm = PathwiseWorldModel(model, num_paths=4, sample_kwargs={"num_features": 8})
+    assert wm.dtype == F64  # from the model's buffer
+    assert model.calls == [(4, {"dtype": F64, "num_features": 8})]
+    td = batch((4,))
+    out = wm(td.clone())["next", "observation"]
+    torch.testing.assert_close(out, td["observation"] + torch.arange(4, dtype=F64)[:, None])
+    wm.mode = "mean"
+    torch.testing.assert_close(wm(td.clone())["next", "observation"], 3 * td["observation"])
+
+
+def test_gp_world_model_is_a_pathwise_world_model_of_the_gp(exact_gp):
+    wm = GPWorldModel(exact_gp, num_features=16, shared_basis=True)
+    assert isinstance(wm, PathwiseWorldModel) and wm.gp is wm.model is exact_gp
+    assert wm.sample_kwargs == {"shared_basis": True, "num_features": 16}
+    assert wm.resample(3).num_paths == 3
+
+
+def test_pathwise_world_model_refuses_a_model_without_the_interface():
+    with pytest.raises(
+        ValueError, match=r"the DynamicsModel protocol\); Linear has no predict, sample_paths"
+    ):
+        PathwiseWorldModel(torch.nn.Linear(2, 2))
+    with pytest.raises(
+        ValueError, match=r"PathwiseWorldModel.resample: num_paths must be a positive int, got True"
+    ):
+        PathwiseWorldModel(_Recorder()).resample(True)
