@@ -266,3 +266,10 @@ def test_bad_input_raises_and_leaves_the_model_unchanged(toy_model):
 def test_bad_arguments_raise(kwargs, message):
     with pytest.raises(ValueError, match=message):
         EnsembleDynamics(2, 1, **kwargs)
+
+
+def test_a_generator_makes_draws_reproducible(toy_model):
+    a, b = (toy_model.sample_paths(7, generator=torch.Generator().manual_seed(3)) for _ in range(2))
+    assert torch.equal(a.member, b.member) and torch.equal(a.noise, b.noise)
+    c = toy_model.sample_paths(7, generator=torch.Generator().manual_seed(4))
+    assert not torch.equal(a.noise, c.noise)

@@ -213,6 +213,8 @@ class EnsembleDynamics(nn.Module):
             dtype=self.dtype,
             owner="EnsembleDynamics",
         )
+        device = self.input_mean.device
+        inputs, targets = inputs.to(device), targets.to(device)
         n = inputs.shape[0]
         n_hold = math.ceil(self.holdout_fraction * n) if self.holdout_fraction > 0 else 0
         if n - n_hold < 2:
@@ -220,7 +222,7 @@ class EnsembleDynamics(nn.Module):
                 f"EnsembleDynamics.fit needs at least 2 training transitions besides the "
                 f"{n_hold} held out (holdout_fraction={self.holdout_fraction}), got {n} in all."
             )
-        order = torch.randperm(n)
+        order = torch.randperm(n, device=device)
         train, hold = order[n_hold:], order[:n_hold]
         backup = copy.deepcopy(self.state_dict())
         try:
@@ -290,7 +292,8 @@ class EnsembleDynamics(nn.Module):
             num_paths: ``P``.
             dtype: dtype of the returned paths (default: the model's).
             noise_scale: multiplies the fixed noise ``eps_i``; ``0`` gives member means.
-            generator: optional random generator, for reproducible draws.
+            generator: optional CPU random generator, for reproducible draws (the draw is
+                made on the CPU and moved to the model's device).
 
         Returns:
             :class:`EnsembleSamplePaths`, called as ``paths(observation, action, path_id)``.
@@ -365,14 +368,14 @@ class EnsembleDynamics(nn.Module):
             lr=self.lr,
             foreach=True,  # one fused update of all parameters, also on CPU
         )
-        bootstrap = torch.randint(n, (M, n))
-        best = torch.full((M,), math.inf, dtype=self.dtype)
+        bootstrap = torch.randint(n, (M, n), device=x.device)
+        best = torch.full((M,), math.inf, dtype=self.dtype, device=x.device)
         best_weights = [t.detach().clone() for t in (*self.weights, *self.biases)]
         history = {"train_nll": [], "holdout_mse": [], "holdout_nll": []}
         stale = 0
         for _ in range(self.max_epochs):
-            shuffled = bootstrap.gather(1, torch.argsort(torch.rand(M, n), dim=1))
-            total = torch.zeros((), dtype=self.dtype)
+            shuffled = bootstrap.gather(1, torch.argsort(torch.rand(M, n, device=x.device), dim=1))
+            total = torch.zeros((), dtype=self.dtype, device=x.device)
             for batch in shuffled.split(self.batch_size, dim=1):
                 mean, log_var = self._forward(x[batch])
                 nll = (((mean - y[batch]) ** 2) * (-log_var).exp() + log_var).mean()
