@@ -7,11 +7,11 @@ symbol (PETS)          here
 :math:`\\tilde f_b`     member ``b``: an MLP ``(x, u) -> (mu_b, log sigma_b^2)`` of the
                        standardised delta; all members run as one batched
                        computation (stacked weights, ``torch.baddbmm``)
-NLL (Eq. 2)            ``sum_d (mu_b - y)^2 / sigma_b^2 + log sigma_b^2``, each member
+Gaussian NLL           ``sum_d (mu_b - y)^2 / sigma_b^2 + log sigma_b^2``, each member
                        on its own bootstrap of the training split
 log-variance bounds    ``lv = max - softplus(max - lv)``, ``lv = min + softplus(lv - min)``
                        with learned ``max``/``min`` and the penalty
-                       ``0.01 (sum max - sum min)`` (PETS, App. A.1)
+                       ``0.01 (sum max - sum min)`` (as in PETS's code)
 TS-infinity            path ``i``: member ``b(i)`` and noise ``eps_i ~ N(0, I)`` fixed for
                        the rollout: ``f_i(z) = mu_b(z) + sigma_b(z) eps_i``
 moment matching        ``predict``: ``mean = avg_b mu_b``, ``var = avg_b sigma_b^2 +
