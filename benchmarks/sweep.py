@@ -6,7 +6,8 @@ options at their defaults), ``--wandb disabled --no-video``, one torch thread pe
 baseline runs them as 4 ``safetraj train`` commands one after another; the sweep runs them as
 ``safetraj sweep`` on a local Ray (as many at once as there are cores). Both are timed from
 the command's start to its exit (interpreter start, imports, Ray start-up included), in fresh
-temporary folders. ``ratio`` is the sweep's wall time over the baseline's.
+temporary folders. ``ratio`` is the sweep's wall time over the baseline's. The 1-minute load
+average is printed before and after each half: on shared cores, other jobs change both.
 
 Run: ``python benchmarks/sweep.py`` (about 5 minutes on 2 cores; ``--policy-steps`` and
 ``--episodes`` change the run length).
@@ -38,6 +39,10 @@ def timed(argv: list[str]) -> float:
     return wall
 
 
+def load() -> str:
+    return f"load average {os.getloadavg()[0]:.1f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3)
@@ -52,6 +57,7 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as folder:
         one_by_one = 0.0
+        print(f"one after another, {load()}", flush=True)
         for mode in MODES:
             for seed in SEEDS:
                 argv = ["train", "--safety", mode, "--seed", str(seed), "--no-progress", *run]
@@ -60,7 +66,9 @@ def main() -> None:
                 one_by_one += wall
         seeds = ",".join(map(str, SEEDS))
         sweep = ["sweep", "--safety", *MODES, "--seeds", seeds, *run]
+        print(f"safetraj sweep, {load()}", flush=True)
         at_once = timed([*sweep, "--output-dir", f"{folder}/sweep"])
+        print(f"done, {load()}", flush=True)
     print(f"one after another: {one_by_one:.1f} s")
     print(f"safetraj sweep:    {at_once:.1f} s")
     print(f"ratio:             {at_once / one_by_one:.2f}")
