@@ -67,7 +67,7 @@ def add_sweep_command(commands: argparse._SubParsersAction) -> None:
         description="Runs one `safetraj train` run per safety mode and seed as Ray tasks (one "
         "CPU each), writing the run folders OUTPUT_DIR/<task>-<safety>-seed<S>, "
         "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
-        conflict_handler="resolve",  # --safety, --seed and --output-dir change meaning
+        conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
     )
     _add_config_options(sweep)
     sweep.add_argument(
@@ -92,6 +92,19 @@ def add_sweep_command(commands: argparse._SubParsersAction) -> None:
         required=True,
         metavar="DIR",
         help="the sweep folder: run folders, summary.csv and plots.png",
+    )
+    sweep.add_argument(
+        "--threads",
+        type=int,
+        default=argparse.SUPPRESS,
+        metavar="THREADS",
+        help="torch threads per run, and the CPUs its Ray task asks for (default: 1)",
+    )
+    sweep.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=argparse.SUPPRESS,
+        help="each run's own progress bars (default: off; the sweep has one bar over runs)",
     )
     sweep.add_argument(
         "--config",
