@@ -331,14 +331,11 @@ def train_run(config: dict, action: str) -> dict:
     Returns:
         The run's :func:`run_summary`.
     """
-    import torch
-
     from torchrl_safetraj.cli import prepare_train
-    from torchrl_safetraj.trainers.loop import Run
+    from torchrl_safetraj.trainers.loop import Run  # it sets torch's threads to config.threads
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     resolved = TrainConfig.from_dict(config).resolve()
-    torch.set_num_threads(resolved.threads)
     if action == "restart":  # safetraj train has no way to start a folder again
         run = RunDir.open(resolved.run_dir, need_checkpoint=False)
         run.lock()
