@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import warnings
 
 import gymnasium as gym
@@ -103,16 +102,14 @@ def test_scripted_upward_motion_terminates_at_the_ceiling(env):
         env.step(np.zeros(7, np.float32))
 
 
-def test_fifty_steps_take_under_a_second_and_truncate(env):
+def test_fifty_steps_truncate(env):
+    # how fast a step is lives in benchmarks/, not in a timed test that fails on a busy machine
     env.reset(seed=0)
-    start = time.perf_counter()
     for k in range(50):
         action = np.zeros(7, np.float32)
         action[0] = 0.15 * np.sin(k / 3)  # swing the base joint: stays clear of the ceiling
         _, _, terminated, truncated, _ = env.step(action)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 1.0, f"50 steps took {elapsed:.2f} s"
-    assert truncated and not terminated
+        assert not terminated and bool(truncated) == (k == 49)
 
 
 def test_position_control_tracks_residuals_and_gains_matter():
