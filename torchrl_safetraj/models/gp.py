@@ -162,10 +162,12 @@ class GPDynamics(nn.Module):
         The ``D`` outputs are fitted as one batch with the analytic gradient of the exact
         likelihood (or autograd through Titsias' collapsed bound for the sparse GP; see
         :mod:`._fitting`). From scratch, L-BFGS runs ``max_iter`` iterations on a random subset of
-        ``fit_subset_size`` transitions, then ``refine_iter`` on all of them. A refit
-        warm-starts from the previous hyper-parameters (mapped to the new data's
-        standardisation) and runs the ``refine_iter`` iterations alone, so calling it once per
-        episode is cheap; the default start is tried only if the warm start diverges.
+        ``fit_subset_size`` transitions, then ``refine_iter`` on all of them (``max_iter`` on
+        all of them if there are no more than ``fit_subset_size``). A refit warm-starts from the
+        previous hyper-parameters (mapped to the new data's standardisation) and, beyond
+        ``fit_subset_size`` transitions, runs the ``refine_iter`` iterations alone, so calling
+        it once per episode is cheap; the default start is tried only if the warm start
+        diverges.
 
         Args:
             data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
