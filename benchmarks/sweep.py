@@ -16,6 +16,7 @@ Run: ``python benchmarks/sweep.py`` (about 5 minutes on 2 cores; ``--policy-step
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import subprocess
 import sys
@@ -69,6 +70,10 @@ def main() -> None:
         print(f"safetraj sweep, {load()}", flush=True)
         at_once = timed([*sweep, "--output-dir", f"{folder}/sweep"])
         print(f"done, {load()}", flush=True)
+        with open(f"{folder}/sweep/summary.csv", newline="") as f:
+            for row in csv.DictReader(f):  # each run's own wall time inside the sweep
+                seconds = float(row["wall_time_s"])
+                print(f"  {row['experiment']} seed {row['seed']} in the sweep: {seconds:.1f} s")
     print(f"one after another: {one_by_one:.1f} s")
     print(f"safetraj sweep:    {at_once:.1f} s")
     print(f"ratio:             {at_once / one_by_one:.2f}")
