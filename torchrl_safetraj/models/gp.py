@@ -25,10 +25,9 @@ from tensordict import TensorDictBase
 from torch import Tensor, nn
 
 from torchrl_safetraj.models._fitting import exact_objective, minimise, sparse_objective
+from torchrl_safetraj.models.base import transition_pairs
 from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
-
-_NEXT_OBS = ("next", "observation")
 
 
 class GPDynamics(nn.Module):
@@ -321,34 +320,13 @@ class GPDynamics(nn.Module):
 
     def _training_pairs(self, data: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Validated ``(inputs (N, D+U), targets (N, D))`` in the model's dtype."""
-        if not isinstance(data, TensorDictBase):
-            raise ValueError(f"fit expects a TensorDict of transitions, got {type(data).__name__}.")
-        dims = {"observation": self.obs_dim, "action": self.action_dim, _NEXT_OBS: self.obs_dim}
-        values = {}
-        for key, dim in dims.items():
-            if key not in data.keys(include_nested=True):
-                raise ValueError(
-                    f"fit data is missing the key {key!r}; it needs 'observation', 'action' and "
-                    "('next', 'observation') as a TorchRL replay buffer stores them."
-                )
-            value = data.get(key)
-            if value.shape != (*data.batch_size, dim):
-                raise ValueError(
-                    f"fit data key {key!r} must have shape (*batch, {dim}) with batch "
-                    f"{tuple(data.batch_size)}, got {tuple(value.shape)}."
-                )
-            value = value.reshape(-1, dim).to(self.dtype)
-            if not torch.isfinite(value).all():
-                raise ValueError(
-                    f"fit data key {key!r} contains NaN or inf; drop those transitions first."
-                )
-            values[key] = value
-        if values["observation"].shape[0] < 2:
-            raise ValueError(
-                f"fit needs at least 2 transitions, got {values['observation'].shape[0]}."
-            )
-        inputs = torch.cat([values["observation"], values["action"]], dim=-1)
-        return inputs, values[_NEXT_OBS] - values["observation"]
+        return transition_pairs(
+            data,
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            dtype=self.dtype,
+            owner="GPDynamics",
+        )
 
     def _initial_hyperparameters(self):
         """Fresh kernel and likelihood modules at the default starting point."""
