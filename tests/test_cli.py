@@ -72,7 +72,7 @@ def tiny_run(tmp_path_factory) -> RunDir:
         "episode 0 (policy)",
         "episode 1 (policy)",
     ]
-    assert lines[1].endswith(" s") and "rejected " in lines[1] and "GP fit " in lines[1]
+    assert lines[1].endswith(" s") and "rejected " in lines[1] and ", fit " in lines[1]
     assert "\r" not in result.stdout and "\r" not in result.stderr
     return RunDir(path)
 

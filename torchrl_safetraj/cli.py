@@ -27,6 +27,7 @@ from torchrl_safetraj.trainers.config import (
     DTYPES,
     LOGGERS,
     SAFETY_MODES,
+    WORLD_MODELS,
     TASK_DEFAULTS,
     WANDB_MODES,
     TrainConfig,
@@ -45,7 +46,13 @@ RESUMABLE = (
     "threads",
     "checkpoint_interval",
 )
-_CHOICES = {"safety": SAFETY_MODES, "wandb": WANDB_MODES, "logger": LOGGERS, "dtype": DTYPES}
+_CHOICES = {
+    "safety": SAFETY_MODES,
+    "wandb": WANDB_MODES,
+    "logger": LOGGERS,
+    "dtype": DTYPES,
+    "world_model": WORLD_MODELS,
+}
 
 
 class _Parser(argparse.ArgumentParser):

@@ -56,6 +56,7 @@ def test_names_and_paths():
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
         ({"policy_lengthscale": 0.0}, r"policy_lengthscale must be a positive number, got 0.0"),
         ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),
+        ({"world_model": "mlp"}, r"unknown world_model 'mlp'; choose one of: gp, ensemble"),
         ({"wandb": "yes"}, r"unknown wandb 'yes'; choose one of: offline, online, disabled"),
         ({"video": "yes"}, r"video must be true or false, got 'yes'"),
         ({"name": "a/b"}, r"name must not contain '/', got 'a/b'"),

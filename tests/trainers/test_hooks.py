@@ -53,11 +53,11 @@ def test_run_state_phases_and_round_trip():
         (1, False, True),
         (2, False, False),
     ]
-    state.total_env_steps, state.update = 123, {"gp_fit_s": 0.5}
+    state.total_env_steps, state.update = 123, {"model_fit_s": 0.5}
     saved = state.state_dict()
     copy = RunState(random_episodes=2, episodes=3)
     copy.load_state_dict(saved)
-    assert (copy.episodes_done, copy.total_env_steps, copy.update) == (5, 123, {"gp_fit_s": 0.5})
+    assert (copy.episodes_done, copy.total_env_steps, copy.update) == (5, 123, {"model_fit_s": 0.5})
     assert copy.wall_time() >= saved["wall_time"]  # the clock continues from the saved time
 
 
@@ -289,7 +289,7 @@ def _refit(state: RunState, fallback=None) -> tuple[ModelRefit, UpdateStats]:
     stats = UpdateStats()
     refit = ModelRefit(
         state=state,
-        gp=None,
+        model=None,
         replay_buffer=None,
         model_env=None,
         task=get_task("cartpole"),
@@ -376,7 +376,7 @@ def test_episode_log_joins_the_episode_and_the_preceding_update():
     log = EpisodeLog(state=state, task=task, write=rows.append)
     random_episode = env.rollout(50, break_when_any_done=True)
     log(random_episode)
-    state.update = {"expected_return": 5.0, "gp_fit_s": 0.1}
+    state.update = {"expected_return": 5.0, "model_fit_s": 0.1}
     second = env.rollout(50, break_when_any_done=True)
     log(second)
     assert [set(r) for r in rows] == [set(METRIC_COLUMNS)] * 2
@@ -407,7 +407,7 @@ def _policy_evaluation(evaluate) -> tuple[PolicyEvaluation, RunState]:
     state = RunState(random_episodes=1, episodes=2)
     state.episodes_done = 1  # after the random episode: the update ran
     refit, stats = _refit(state)
-    state.update = {"gp_fit_s": 0.5, "num_data": 50}
+    state.update = {"model_fit_s": 0.5, "num_data": 50}
     return PolicyEvaluation(state=state, refit=refit, stats=stats, evaluate=evaluate), state
 
 
@@ -422,7 +422,7 @@ def test_policy_evaluation_puts_the_scores_in_the_row_of_the_next_episode():
     hook(TensorDict())
     assert calls == [0]  # the first learned episode runs the new policy
     assert (state.update["success_rate"], state.update["violation_rate"]) == (0.25, 0.1)
-    assert state.update["gp_fit_s"] == 0.5 and "policy_opt_s" in state.update
+    assert state.update["model_fit_s"] == 0.5 and "policy_opt_s" in state.update
     rows = []
     EpisodeLog(state=state, task=get_task("cartpole"), write=rows.append)(_short_episode())
     assert (rows[0]["episode"], rows[0]["success_rate"], rows[0]["eval_task_return"]) == (

@@ -60,7 +60,7 @@ def test_one_row_per_real_episode(finished):
     assert all(set(r) == set(METRIC_COLUMNS) for r in rows)
     # the random episode has no preceding update; each learned one has one of K steps
     assert all(r["expected_return"] == r["expected_return"] for r in rows[1:])  # not NaN
-    assert rows[0]["gp_fit_s"] != rows[0]["gp_fit_s"]
+    assert rows[0]["model_fit_s"] != rows[0]["model_fit_s"]
     assert [r["num_data"] for r in rows[1:]] == [rows[0]["env_steps"], rows[1]["total_env_steps"]]
     assert rows[-1]["total_env_steps"] == sum(r["env_steps"] for r in rows)
     assert [r["wall_time_s"] for r in rows] == sorted(r["wall_time_s"] for r in rows)
@@ -93,7 +93,7 @@ def test_replay_buffer_and_gp_hold_every_real_transition(finished):
         data["next", "observation"][: first - 1], data["observation"][1:first]
     )
     # the GP was last fitted before the last episode: on all data but that episode
-    assert exp.gp.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
+    assert exp.model.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
 
 
 def test_every_stored_transition_is_one_step_of_the_real_dynamics(finished):
@@ -141,7 +141,7 @@ def test_resume_of_a_finished_run_is_a_no_op(finished):
     again = Run(config, RunDir.open(run.path), resume=True)
     assert again.exp.state.episodes_done == 3
     assert len(again.exp.replay_buffer) == rows[-1]["total_env_steps"]
-    assert again.exp.gp.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
+    assert again.exp.model.num_data == rows[-1]["total_env_steps"] - rows[-1]["env_steps"]
     assert repr(again.train()) == repr(rows)  # repr: NaN == NaN
 
 
@@ -261,7 +261,7 @@ def test_a_run_killed_inside_the_first_update_resumes_from_its_checkpoint(tmp_pa
     rows = resumed.train()
     assert steps == list(range(killed_at["update_steps"] + 1, K + 1))
     assert [r["episode"] for r in rows] == [-1, 0]
-    assert rows[1]["gp_fit_s"] == saved_update["gp_fit_s"]  # no second GP fit
+    assert rows[1]["model_fit_s"] == saved_update["model_fit_s"]  # no second GP fit
     assert rows[1]["num_data"] == rows[0]["env_steps"]
     assert not [p for p in run.path.iterdir() if "checkpoint-" in p.name]  # nothing left over
 
@@ -392,6 +392,23 @@ def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, t
         session = Run(config, copy, resume=True)
     assert session.exp.state.episodes_done == 2 and not session.update.pending
     session.run.unlock()
+
+
+def test_the_ensemble_world_model_trains_checkpoints_and_resumes(tmp_path):
+    config = tiny_config(tmp_path, world_model="ensemble", episodes=1, safety="penalty")
+    run = RunDir.create(config.run_dir, config)
+    session = Run(config, run, eval_episodes=EVAL_EPISODES)
+    initial = {k: v.clone() for k, v in session.exp.policy.state_dict().items()}
+    rows = session.train()
+    assert type(session.exp.model).__name__ == "EnsembleDynamics"
+    assert rows[1]["model_fit_s"] > 0 and rows[1]["expected_return"] == rows[1]["expected_return"]
+    assert not torch.equal(initial["weights"], session.exp.policy.state_dict()["weights"])
+    components = Checkpoint.manifest(run.checkpoint_path)["components"]
+    assert "trainer_module.ensemble" in components and "trainer_module.gp" not in components
+    again = Run(config, RunDir.open(run.path), resume=True)
+    for name, value in session.exp.model.state_dict().items():
+        torch.testing.assert_close(again.exp.model.state_dict()[name], value)
+    assert repr(again.train()) == repr(rows)
 
 
 def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):

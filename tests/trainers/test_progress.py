@@ -29,7 +29,7 @@ def row(*, episode: int, ret: float, success: float, violation: float, rate: flo
         "violation": violation,
         "success_rate": rate,
         "frac_rejected": math.nan if update else 0.125,
-        "gp_fit_s": math.nan if update else 2.04,
+        "model_fit_s": math.nan if update else 2.04,
         "policy_opt_s": math.nan if update else 31.25,
     }
 
@@ -67,9 +67,9 @@ def test_without_bars_each_episode_is_one_plain_line(capsys):
     assert captured.err == ""  # no bars
     assert captured.out.splitlines() == [
         "episode -1 (random): return -0.500, success no, violation yes, rejected -, "
-        "GP fit -, update -",
+        "fit -, update -",
         "episode 0 (policy): return 12.346, success yes, violation no, rejected 12%, "
-        "GP fit 2.0 s, update 31.2 s",
+        "fit 2.0 s, update 31.2 s",
     ]
     assert "\r" not in captured.out and "\x1b" not in captured.out
     assert progress.violations == 1

@@ -55,6 +55,19 @@ def test_metrics_round_trip_keeps_nan_ints_and_text(tmp_path, config):
     assert header == ",".join(METRIC_COLUMNS)
 
 
+def test_a_metrics_file_of_an_older_version_reads_its_gp_fit_column_as_model_fit(
+    tmp_path, config
+):
+    run = RunDir.create(tmp_path / "run", config)
+    run.append_metrics(_row(0, model_fit_s=2.5))
+    old = run.metrics_path.read_text().replace("model_fit_s", "gp_fit_s")
+    run.metrics_path.write_text(old)
+    assert run.read_metrics()[0]["model_fit_s"] == 2.5
+    run.append_metrics(_row(1, model_fit_s=3.0))  # rewritten with today's header
+    assert [r["model_fit_s"] for r in run.read_metrics()] == [2.5, 3.0]
+    assert "gp_fit_s" not in run.metrics_path.read_text()
+
+
 def test_truncate_drops_rows_written_after_the_checkpoint(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     for episode in range(-1, 3):

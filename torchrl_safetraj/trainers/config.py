@@ -21,6 +21,7 @@ SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
+WORLD_MODELS = ("gp", "ensemble")
 
 #: Per-task values of the fields whose default is ``None``.
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -70,6 +71,7 @@ class TrainConfig:
     episodes: int | None = None  #: E, real episodes run with the learned policy.
     random_episodes: int = 1  #: J, random-policy episodes that pre-train the GP.
     # -- the imagined side -------------------------------------------------------------
+    world_model: str = "gp"  #: dynamics model refitted every episode: GPDynamics or EnsembleDynamics (PETS).
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
@@ -79,8 +81,8 @@ class TrainConfig:
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
     min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
-    num_inducing: int | None = None  #: M inducing points for a sparse GP (None: exact GP).
-    gp_max_iter: int = 100  #: L-BFGS iterations per GP (re)fit, warm-started.
+    num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
+    gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit, warm-started.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
     policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.
@@ -145,6 +147,7 @@ class TrainConfig:
         _choice("wandb", self.wandb, WANDB_MODES)
         _choice("logger", self.logger, LOGGERS)
         _choice("dtype", self.dtype, DTYPES)
+        _choice("world_model", self.world_model, WORLD_MODELS)
         for name, minimum in (
             ("seed", 0),
             ("episodes", 1),
@@ -259,5 +262,6 @@ __all__ = [
     "TASK_DEFAULTS",
     "TrainConfig",
     "WANDB_MODES",
+    "WORLD_MODELS",
     "field_docs",
 ]

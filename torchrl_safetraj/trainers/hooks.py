@@ -7,7 +7,7 @@ Trainer stage               here
 ==========================  ====================================================================
 ``batch_process``           ``ReplayBufferTrainer.extend``: the episode joins the data
 ``pre_steps_log``           :class:`EpisodeLog`: score the episode, write its metrics row
-``pre_optim_steps``         :class:`ModelRefit`: refit the GP on all data (warm start), redraw
+``pre_optim_steps``         :class:`ModelRefit`: refit the dynamics model on all data, redraw
                             the paths (and start states), reset the learning rate
 ``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input
 ``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
@@ -67,7 +67,7 @@ METRIC_COLUMNS = (
     "safe_fallbacks",
     "grad_norm",
     "nonfinite_grads",
-    "gp_fit_s",
+    "model_fit_s",
     "policy_opt_s",
     "num_data",
 )
@@ -125,7 +125,10 @@ class RunState(TrainerHookBase):
         self.total_env_steps = int(state_dict["total_env_steps"])
         self.wall_time_before = float(state_dict["wall_time"])
         self.started = time.perf_counter()
-        self.update = dict(state_dict["update"])
+        update = dict(state_dict["update"])
+        if "gp_fit_s" in update:  # a checkpoint of a safetraj before --world-model
+            update["model_fit_s"] = update.pop("gp_fit_s")
+        self.update = update
 
     def register(self, trainer: Trainer, name: str = "run_state") -> None:
         trainer.register_module(name, self)
@@ -200,11 +203,12 @@ class UpdateStats:
 
 
 class ModelRefit(TrainerHookBase):
-    """Before the policy steps: refit the GP on all data, redraw paths and start states.
+    """Before the policy steps: refit the dynamics model on all data, redraw paths and starts.
 
     Args:
         state: the :class:`RunState`.
-        gp: the GP dynamics model (``fit(td)``).
+        model: the dynamics model (:class:`~torchrl_safetraj.models.base.DynamicsModel`:
+            ``fit(tensordict)``), e.g. the GP (warm-started) or the ensemble.
         replay_buffer: all real transitions so far.
         model_env: the imagined env (a ``PathwiseModelEnv``, possibly transformed).
         task: the task (its initial-state distribution).
@@ -213,7 +217,7 @@ class ModelRefit(TrainerHookBase):
             imagined trajectory rejected, even after re-sampling): without a gradient the
             policy cannot change, so the next real episode's data is the way forward.
         stats: the update's :class:`UpdateStats`, reset here.
-        on_start: called with the GP fit time once the model is ready (progress display).
+        on_start: called with the fit time once the model is ready (progress display).
         fallback: called once per update when its first ``skip_patience`` steps kept no
             trajectory (the model rejects the current policy from every start); returns
             whether it replaced the policy (e.g. :meth:`LastSafePolicy.restore`), in which
@@ -224,7 +228,7 @@ class ModelRefit(TrainerHookBase):
         self,
         *,
         state: RunState,
-        gp,
+        model,
         replay_buffer,
         model_env,
         task: Task,
@@ -235,7 +239,7 @@ class ModelRefit(TrainerHookBase):
         fallback: Callable[[], bool] | None = None,
     ) -> None:
         self.state = state
-        self.gp = gp
+        self.model = model
         self.replay_buffer = replay_buffer
         self.model_env = model_env
         self.base_env = model_env.base_env if hasattr(model_env, "base_env") else model_env
@@ -252,12 +256,11 @@ class ModelRefit(TrainerHookBase):
         if not self.state.updating:
             return
         tic = time.perf_counter()
-        self.gp.fit(self.replay_buffer[:])
+        self.model.fit(self.replay_buffer[:])
         fit_s = time.perf_counter() - tic
         self.stats.reset()
-        self.state.update = {"gp_fit_s": fit_s, "num_data": len(self.replay_buffer)}
-        # the paths of the previous posterior are stale: draw from the new one
-        self.base_env.world_model.mode = "sample"
+        self.state.update = {"model_fit_s": fit_s, "num_data": len(self.replay_buffer)}
+        # the paths of the previous fit are stale: draw from the new one
         self.base_env.resample()
         num_paths = self.base_env.num_paths
         self.start = TensorDict(batch_size=[num_paths])

@@ -4,9 +4,10 @@
 paper (Sec. IV, V)                       here (TorchRL part)
 =======================================  ===========================================================
 real system, episode ends at violation   ``GymEnv`` + ``SafetyRejection(terminate=True)``
-J random episodes pre-train the GP       :class:`~.hooks.WarmupPolicy` in the same ``Collector``
+J random episodes pre-train the model   :class:`~.hooks.WarmupPolicy` in the same ``Collector``
 data of all episodes                     ``TensorDictReplayBuffer(LazyTensorStorage)``
 GP dynamics (Eqs. 3-6), refit per ep.    :class:`~torchrl_safetraj.models.gp.GPDynamics`, warm-started
+                                         (``--world-model ensemble``: :class:`~torchrl_safetraj.models.ensemble.EnsembleDynamics`)
 P pathwise samples (Eq. 7), horizon T    ``PathwiseModelEnv`` + ``SafetyRejection`` (flags only)
 expected return (Eq. 8), rejection       :class:`~torchrl_safetraj.objectives.pilco.PILCOLoss`
 RBF policy (Eq. 9)                       :class:`~torchrl_safetraj.modules.rbf.RBFPolicy`
@@ -39,8 +40,9 @@ from torchrl.record.loggers import Logger, WandbLogger
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase, UpdateWeights
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
+from torchrl_safetraj.models.ensemble import EnsembleDynamics
 from torchrl_safetraj.models.gp import GPDynamics
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.tasks import get_task
@@ -79,8 +81,8 @@ class Experiment:
     task: Task
     env: EnvBase
     replay_buffer: TensorDictReplayBuffer
-    gp: GPDynamics
-    world_model: GPWorldModel
+    model: GPDynamics | EnsembleDynamics
+    world_model: PathwiseWorldModel
     model_env: TransformedEnv
     policy: RBFPolicy
     actor: TensorDictModule
@@ -103,21 +105,12 @@ def build(config: TrainConfig) -> Experiment:
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     task = get_task(config.task)
-    dtype = getattr(torch, config.dtype)
     state = RunState(random_episodes=config.random_episodes, episodes=config.episodes)
     env = make_real_env(task)
     replay_buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(state.total_episodes * task.horizon)
     )
-    gp = GPDynamics(
-        task.obs_dim,
-        task.action_dim,
-        num_inducing=config.num_inducing,
-        max_iter=config.gp_max_iter,
-    )
-    # "mean" until the first fit: PathwiseModelEnv draws paths at construction in "sample"
-    # mode, which needs a fitted GP; ModelRefit switches to "sample" after every fit.
-    world_model = GPWorldModel(gp, mode="mean", num_features=config.num_features, dtype=dtype)
+    model, world_model = make_world_model(config, task)
     model_env = TransformedEnv(
         PathwiseModelEnv(
             world_model,
@@ -152,7 +145,7 @@ def build(config: TrainConfig) -> Experiment:
         task=task,
         env=env,
         replay_buffer=replay_buffer,
-        gp=gp,
+        model=model,
         world_model=world_model,
         model_env=model_env,
         policy=policy,
@@ -162,6 +155,34 @@ def build(config: TrainConfig) -> Experiment:
         collector=collector,
         state=state,
     )
+
+
+def make_world_model(
+    config: TrainConfig, task: Task
+) -> tuple[GPDynamics | EnsembleDynamics, PathwiseWorldModel]:
+    """The dynamics model of ``config.world_model`` (not fitted) and its world model.
+
+    The world model draws its paths in the pipeline dtype, lazily: the model env's first
+    reset comes after :class:`~.hooks.ModelRefit`'s first fit.
+
+    Examples:
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> config = TrainConfig(world_model="ensemble").resolve()
+        >>> model, world_model = make_world_model(config, get_task("cartpole"))
+        >>> type(model).__name__, world_model.dtype, world_model.num_paths
+        ('EnsembleDynamics', torch.float32, None)
+    """
+    dtype = getattr(torch, config.dtype)
+    if config.world_model == "ensemble":
+        model = EnsembleDynamics(task.obs_dim, task.action_dim)
+        return model, PathwiseWorldModel(model, dtype=dtype)
+    gp = GPDynamics(
+        task.obs_dim,
+        task.action_dim,
+        num_inducing=config.num_inducing,
+        max_iter=config.gp_max_iter,
+    )
+    return gp, GPWorldModel(gp, num_features=config.num_features, dtype=dtype)
 
 
 def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictModule]:
@@ -355,7 +376,8 @@ class Run:
         trainer.register_op("batch_process", self._check_episode)  # before it is stored
         trainer.register_op("batch_process", ReplayBufferTrainer(exp.replay_buffer).extend)
         state.register(trainer)
-        trainer.register_module("gp", exp.gp)
+        # named after the kind ("gp", "ensemble"): a GP run's checkpoint keeps its old name
+        trainer.register_module(config.world_model, exp.model)
         EpisodeLog(state=state, task=exp.task, write=self._write_row).register(trainer)
         trainer.register_op("pre_steps_log", self._checkpoint_before_update)
         self.lr_decay = LRDecay(
@@ -365,7 +387,7 @@ class Run:
         self.safe_policy.register(trainer)
         self.refit = ModelRefit(
             state=state,
-            gp=exp.gp,
+            model=exp.model,
             replay_buffer=exp.replay_buffer,
             model_env=exp.model_env,
             task=exp.task,
@@ -460,13 +482,12 @@ class Run:
 
     def _restore_update(self, resumed: dict[str, Any]) -> None:
         """Puts the hooks back where a checkpoint inside an update left them; the model
-        env draws fresh paths from the restored GP."""
+        env draws fresh paths from the restored model."""
         exp = self.exp
         vars(self.update.stats).update(resumed["stats"])
         self.update.stepper._last_kept = resumed["last_kept"]
         self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
         self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
-        exp.world_model.mode = "sample"
         exp.model_env.base_env.resample()
         if self.reward_width is not None:
             self.reward_width.reset(self.exp.state.next_episode)
@@ -474,8 +495,8 @@ class Run:
                 self.reward_width()
         self.update.start()
         if self.progress is not None:
-            gp_fit_s = exp.state.update["gp_fit_s"]
-            self.progress.start_update(gp_fit_s, steps_done=self.update.stats.steps)
+            fit_s = exp.state.update["model_fit_s"]
+            self.progress.start_update(fit_s, steps_done=self.update.stats.steps)
 
     # -- hook callbacks ------------------------------------------------------------------
     def _check_episode(self, batch: TensorDictBase) -> None:
@@ -505,13 +526,13 @@ class Run:
         if self.progress is not None:
             self.progress.episode(row)
 
-    def _on_update_start(self, gp_fit_s: float) -> None:
+    def _on_update_start(self, fit_s: float) -> None:
         self.update.start()
         self.lr_decay.reset()
         if self.reward_width is not None:
             self.reward_width.reset(self.exp.state.next_episode)
         if self.progress is not None:
-            self.progress.start_update(gp_fit_s)
+            self.progress.start_update(fit_s)
 
     def _on_policy_step(self, out) -> None:
         if self.progress is not None:
@@ -600,4 +621,5 @@ __all__ = [
     "build",
     "load_policy",
     "make_actor",
+    "make_world_model",
 ]

@@ -12,14 +12,14 @@ from tqdm.auto import tqdm
 
 def episode_line(row: dict) -> str:
     """One plain line for a metrics row: episode, return, success, violation, rejected
-    fraction, GP fit and update time (``-`` where no update preceded the episode).
+    fraction, model fit and update time (``-`` where no update preceded the episode).
 
     Examples:
         >>> row = {"episode": 2, "phase": "policy", "return": 12.3456, "success": 1.0,
-        ...        "violation": 0.0, "frac_rejected": 0.25, "gp_fit_s": 3.21,
+        ...        "violation": 0.0, "frac_rejected": 0.25, "model_fit_s": 3.21,
         ...        "policy_opt_s": 40.08}
         >>> episode_line(row)
-        'episode 2 (policy): return 12.346, success yes, violation no, rejected 25%, GP fit 3.2 s, update 40.1 s'
+        'episode 2 (policy): return 12.346, success yes, violation no, rejected 25%, fit 3.2 s, update 40.1 s'
     """
 
     def number(key: str, text: str) -> str:
@@ -30,7 +30,7 @@ def episode_line(row: dict) -> str:
         f"success {'yes' if row['success'] else 'no'}, "
         f"violation {'yes' if row['violation'] else 'no'}, "
         f"rejected {number('frac_rejected', '{:.0%}')}, "
-        f"GP fit {number('gp_fit_s', '{:.1f} s')}, update {number('policy_opt_s', '{:.1f} s')}"
+        f"fit {number('model_fit_s', '{:.1f} s')}, update {number('policy_opt_s', '{:.1f} s')}"
     )
 
 
@@ -86,7 +86,7 @@ class Progress:
             violations=self.violations,
         )
 
-    def start_update(self, gp_fit_s: float, *, steps_done: int = 0) -> None:
+    def start_update(self, fit_s: float, *, steps_done: int = 0) -> None:
         """Opens the policy-step bar of one update (``steps_done`` of them already run: an
         update resumed from a checkpoint)."""
         if not self.bars:
@@ -95,7 +95,7 @@ class Progress:
         self.steps = tqdm(
             total=self.policy_steps,
             initial=steps_done,
-            desc=f"policy (GP fit {gp_fit_s:.1f}s)",
+            desc=f"policy (fit {fit_s:.1f}s)",
             unit="step",
             position=1,
             leave=False,

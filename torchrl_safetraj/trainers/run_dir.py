@@ -383,9 +383,14 @@ def _format(value) -> str:
     return str(value)
 
 
+#: columns renamed since a run folder may have been written: old name -> new name.
+LEGACY_COLUMNS = {"gp_fit_s": "model_fit_s"}
+
+
 def _parse(row: dict) -> dict:
     out = {}
     for key, value in row.items():
+        key = LEGACY_COLUMNS.get(key, key)
         if key in _TEXT_COLUMNS:
             out[key] = value
         elif key in _INT_COLUMNS and value not in ("", "nan"):
