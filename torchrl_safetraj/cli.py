@@ -27,9 +27,9 @@ from torchrl_safetraj.trainers.config import (
     DTYPES,
     LOGGERS,
     SAFETY_MODES,
-    WORLD_MODELS,
     TASK_DEFAULTS,
     WANDB_MODES,
+    WORLD_MODELS,
     TrainConfig,
     field_docs,
 )

@@ -55,9 +55,7 @@ def test_metrics_round_trip_keeps_nan_ints_and_text(tmp_path, config):
     assert header == ",".join(METRIC_COLUMNS)
 
 
-def test_a_metrics_file_of_an_older_version_reads_its_gp_fit_column_as_model_fit(
-    tmp_path, config
-):
+def test_a_metrics_file_of_an_older_version_reads_its_gp_fit_column_as_model_fit(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     run.append_metrics(_row(0, model_fit_s=2.5))
     old = run.metrics_path.read_text().replace("model_fit_s", "gp_fit_s")
