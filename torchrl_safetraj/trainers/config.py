@@ -71,9 +71,7 @@ class TrainConfig:
     episodes: int | None = None  #: E, real episodes run with the learned policy.
     random_episodes: int = 1  #: J, random-policy episodes that pre-train the GP.
     # -- the imagined side -------------------------------------------------------------
-    world_model: str = (
-        "gp"  #: dynamics model refitted every episode: GPDynamics or EnsembleDynamics (PETS).
-    )
+    world_model: str = "gp"  #: dynamics model: GPDynamics or the PETS EnsembleDynamics.
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
