@@ -28,6 +28,7 @@ from torchrl_safetraj.trainers.config import (
     LOGGERS,
     SAFETY_MODES,
     TASK_DEFAULTS,
+    TASK_POLICY_FIELDS,
     WANDB_MODES,
     WORLD_MODELS,
     TrainConfig,
@@ -87,7 +88,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         flag = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
         shown = repr(default)
-        if field.name in TASK_DEFAULTS["cartpole"] or field.name == "horizon":
+        if field.name in (*TASK_DEFAULTS["cartpole"], *TASK_POLICY_FIELDS, "horizon"):
             shown = "the task's"
         elif default is None:
             shown = "none"

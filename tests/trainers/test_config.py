@@ -5,9 +5,16 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+import torch
 
+from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks import get_task
-from torchrl_safetraj.trainers.config import TASK_DEFAULTS, TrainConfig, field_docs
+from torchrl_safetraj.trainers.config import (
+    TASK_DEFAULTS,
+    TASK_POLICY_FIELDS,
+    TrainConfig,
+    field_docs,
+)
 
 
 @pytest.mark.parametrize("task", ["cartpole", "panda"])
@@ -16,6 +23,20 @@ def test_resolve_fills_task_defaults_and_horizon(task):
     for name, value in TASK_DEFAULTS[task].items():
         assert getattr(cfg, name) == value
     assert cfg.horizon == get_task(task).horizon == 50
+    for name, attribute in TASK_POLICY_FIELDS.items():
+        assert getattr(cfg, name) == getattr(get_task(task), attribute)
+
+
+@pytest.mark.parametrize("task", ["cartpole", "panda"])
+def test_a_policy_built_from_the_library_starts_as_the_commands_does(task):
+    """RBFPolicy.for_task's defaults are the resolved config's, weights and all."""
+    cfg = TrainConfig(task=task).resolve()
+    policy = RBFPolicy.for_task(get_task(task))
+    assert policy.num_centers == cfg.num_centers
+    torch.testing.assert_close(
+        policy.lengthscale, torch.full_like(policy.lengthscale, cfg.policy_lengthscale)
+    )
+    assert (policy.weights.std().item() == 0.0) == (cfg.init_weight_std == 0.0)
 
 
 def test_explicit_values_beat_task_defaults():

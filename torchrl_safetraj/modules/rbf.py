@@ -144,9 +144,9 @@ class RBFPolicy(nn.Module):
         cls,
         task: Task,
         *,
-        num_centers: int,
-        init_weight_std: float = _INIT_WEIGHT_STD,
-        init_lengthscale: float = _INIT_LENGTHSCALE,
+        num_centers: int | None = None,
+        init_weight_std: float | None = None,
+        init_lengthscale: float | None = None,
     ) -> RBFPolicy:
         """Builds the policy for ``task``: its features, action bounds and operating region.
 
@@ -161,20 +161,34 @@ class RBFPolicy(nn.Module):
 
         Args:
             task: the task (its ``features``, ``action_low`` / ``action_high``, ``init_mean``
-                and ``operating_std`` are used).
-            num_centers: number of RBF centres per action dimension.
-            init_weight_std: standard deviation of the initial weights (see the class).
-            init_lengthscale: initial length-scale of every feature.
+                and ``operating_std`` are used, and its ``policy_*`` defaults).
+
+        Keyword Args:
+            num_centers: number of RBF centres per action dimension (default: the task's
+                ``policy_centers``).
+            init_weight_std: standard deviation of the initial weights, see the class
+                (default: the task's ``policy_init_weight_std``).
+            init_lengthscale: initial length-scale of every feature (default: the task's
+                ``policy_lengthscale``).
+
+        The defaults are those of ``safetraj train``, so a script built from the library
+        starts from the same policy as the command.
 
         Examples:
             >>> from torchrl_safetraj.tasks import get_task
-            >>> policy = RBFPolicy.for_task(get_task("cartpole"), num_centers=20)
+            >>> policy = RBFPolicy.for_task(get_task("cartpole"))
             >>> policy.centers.shape  # (U, N_c, F): sin/cos features of the angle
-            torch.Size([1, 20, 5])
-            >>> still = RBFPolicy.for_task(get_task("cartpole"), num_centers=20, init_weight_std=0)
-            >>> still(torch.randn(3, 4)).abs().max().item()  # no force anywhere
+            torch.Size([1, 50, 5])
+            >>> policy(torch.randn(3, 4)).abs().max().item()  # the cart-pole's still start
             0.0
+            >>> RBFPolicy.for_task(get_task("panda"), num_centers=20).weights.std() > 0
+            tensor(True)
         """
+        num_centers = task.policy_centers if num_centers is None else num_centers
+        if init_weight_std is None:
+            init_weight_std = task.policy_init_weight_std
+        if init_lengthscale is None:
+            init_lengthscale = task.policy_lengthscale
         policy = cls(
             task.obs_dim,
             task.action_dim,

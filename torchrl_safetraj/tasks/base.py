@@ -60,6 +60,11 @@ class Task:
             ``(D,)``: the RBF policy's centres start as ``N(init_mean, operating_std^2)`` draws
             (:meth:`~torchrl_safetraj.modules.RBFPolicy.for_task`). ``None`` uses ``init_std``
             (PILCO's choice, centres from ``p(x_0)``).
+        policy_centers: the RBF policy's default number of centres per action dimension.
+        policy_lengthscale: its default initial length-scale of every feature.
+        policy_init_weight_std: its default std of the initial weights (``0``: zero action).
+            These three are what :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` and
+            ``safetraj train`` use unless told otherwise.
 
     Raises:
         ValueError: if ``operating_std`` is not of shape ``(D,)``, or ``success_steps`` is not
@@ -84,6 +89,9 @@ class Task:
     features_fn: StateFn | None = None
     feature_dim: int | None = None
     operating_std: Tensor | None = None
+    policy_centers: int = 50
+    policy_lengthscale: float = 1.0
+    policy_init_weight_std: float = 0.3
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:

@@ -302,6 +302,11 @@ def make_cartpole_task(**params: float) -> Task:
         features_fn=cartpole_features,
         feature_dim=5,
         operating_std=torch.tensor(OPERATING_STD),
+        # spread centres need a shorter length-scale for the sharp control near upright, and
+        # a still start the model does not reject (docs/notes/2026-12-cartpole-study.md)
+        policy_centers=50,
+        policy_lengthscale=0.5,
+        policy_init_weight_std=0.0,
     )
 
 

@@ -226,6 +226,9 @@ def make_panda_task(
         success_steps=1,
         target=target_t,
         ceiling=float(ceiling),
+        policy_centers=30,
+        policy_lengthscale=1.0,
+        policy_init_weight_std=0.3,
     )
 
 

@@ -23,25 +23,25 @@ LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
 WORLD_MODELS = ("gp", "ensemble")
 
-#: Per-task values of the fields whose default is ``None``.
+#: Fields whose ``None`` takes the task's RBF-policy default (the task's attribute named here),
+#: the same that :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` uses.
+TASK_POLICY_FIELDS = {
+    "num_centers": "policy_centers",
+    "policy_lengthscale": "policy_lengthscale",
+    "init_weight_std": "policy_init_weight_std",
+}
+
+#: Per-task values of the other fields whose default is ``None``.
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "cartpole": {
         "episodes": 8,
         "num_paths": 30,
-        "num_centers": 50,
-        # spread centres (Task.operating_std) need a shorter length-scale for the sharp
-        # control near upright, and a still start the model does not reject (docs/notes/2026-12-cartpole-study.md)
-        "policy_lengthscale": 0.5,
-        "init_weight_std": 0.0,
         "policy_steps": 250,
         "dtype": "float32",
     },
     "panda": {
         "episodes": 25,
         "num_paths": 20,
-        "num_centers": 30,
-        "policy_lengthscale": 1.0,
-        "init_weight_std": 0.3,
         "policy_steps": 100,
         # 50-step panda gradients reach 1e31 (chaotic learned dynamics): finite only in float64,
         # where clip-norm can still use their direction
@@ -134,11 +134,15 @@ class TrainConfig:
             for key, value in TASK_DEFAULTS[self.task].items()
             if getattr(self, key) is None
         }
-        cfg = dataclasses.replace(self, **filled)
-        if cfg.horizon is None:
-            from torchrl_safetraj.tasks import get_task
+        from torchrl_safetraj.tasks import get_task
 
-            cfg.horizon = get_task(cfg.task).horizon
+        task = get_task(self.task)
+        for key, attribute in TASK_POLICY_FIELDS.items():
+            if getattr(self, key) is None:
+                filled[key] = getattr(task, attribute)
+        if self.horizon is None:
+            filled["horizon"] = task.horizon
+        cfg = dataclasses.replace(self, **filled)
         cfg._validate()
         return cfg
 
@@ -260,6 +264,7 @@ __all__ = [
     "LOGGERS",
     "SAFETY_MODES",
     "TASK_DEFAULTS",
+    "TASK_POLICY_FIELDS",
     "TrainConfig",
     "WANDB_MODES",
     "WORLD_MODELS",
