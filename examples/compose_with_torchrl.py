@@ -108,7 +108,10 @@ def main(cfg: Config) -> list[float]:
         ),
         SafetyRejection(task.violation),  # flags only: the loss masks
     )
-    policy = RBFPolicy.for_task(task, num_centers=cfg.num_centers).to(gp.dtype)
+    # PILCO's random initial policy (the cart-pole's own default is the still, zero-weight one)
+    policy = RBFPolicy.for_task(
+        task, num_centers=cfg.num_centers, init_weight_std=0.3, init_lengthscale=1.0
+    ).to(gp.dtype)
     actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
     loss_fn = PILCOLoss(actor, model_env, horizon=cfg.horizon, mode=cfg.mode)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=cfg.lr)

@@ -64,19 +64,30 @@ def test_step_matches_closed_form_and_rewards_next_state(env, box_task):
     assert torch.equal(out["path_id"], torch.arange(P))
 
 
-def test_reward_without_penalty_and_scoped_override(make_linear_gp, box_task):
-    env = PathwiseModelEnv(
-        GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P, include_penalty=False
-    )
+def test_task_reward_and_penalty_are_written_apart_and_reward_follows_include_penalty(
+    make_linear_gp, box_task
+):
     x0 = torch.tensor([[0.45, 0.0]] * P, dtype=torch.float64)  # inside the penalty bump
-    start = env.reset(TensorDict(observation=x0, batch_size=[P]))
-    policy = constant_policy(0.0, env)
-    plain = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
+    rollouts = {}
+    for include in (False, True):
+        env = PathwiseModelEnv(
+            GPWorldModel(make_linear_gp(OFFSETS)),
+            task=box_task,
+            num_paths=P,
+            include_penalty=include,
+        )
+        start = env.reset(TensorDict(observation=x0, batch_size=[P]))
+        torch.testing.assert_close(start["task_reward"], box_task.reward(x0))
+        torch.testing.assert_close(start["penalty"], box_task.penalty(x0))
+        rollouts[include] = env.rollout(
+            2, constant_policy(0.0, env), auto_reset=False, tensordict=start
+        )
+    plain, penalised = rollouts[False], rollouts[True]
     nxt = plain["next", "observation"]
+    for traj in (plain, penalised):
+        torch.testing.assert_close(traj["next", "task_reward"], box_task.reward(nxt))
+        torch.testing.assert_close(traj["next", "penalty"], box_task.penalty(nxt))
     torch.testing.assert_close(plain["next", "reward"], box_task.reward(nxt))
-    with env.penalty(True):
-        penalised = env.rollout(2, policy, auto_reset=False, tensordict=start.clone())
-    assert env.include_penalty is False
     torch.testing.assert_close(penalised["next", "reward"], box_task.total_reward(nxt))
     assert bool((penalised["next", "reward"] < plain["next", "reward"] - 0.1).all())
 

@@ -139,7 +139,7 @@ def test_penalty_mode_keeps_all(make_linear_gp, box_task):
     assert float(out["num_kept"]) == 4.0 and float(out["frac_rejected"]) == 0.0
 
 
-def test_none_mode_drops_the_penalty_and_restores_the_env(make_linear_gp, box_task):
+def test_none_mode_drops_the_penalty_and_leaves_the_env_alone(make_linear_gp, box_task):
     gp = make_linear_gp([drift(0.0, 0.15)], dynamics=False)
     env = make_env(gp, box_task, flag=False)  # no SafetyRejection needed without rejection
     x0 = torch.zeros(2, 2, dtype=F64)
@@ -151,7 +151,7 @@ def test_none_mode_drops_the_penalty_and_restores_the_env(make_linear_gp, box_ta
     assert env.include_penalty is True
 
 
-def test_penalty_mode_turns_the_penalty_on_for_its_rollout_only(make_linear_gp, box_task):
+def test_penalty_mode_adds_the_penalty_whatever_the_envs_own_reward(make_linear_gp, box_task):
     gp = make_linear_gp([drift(0.0, 0.1)], dynamics=False)  # x = 0.1 t: out at t = 5
     env = make_env(gp, box_task, include_penalty=False)
     x0 = torch.zeros(2, 2, dtype=F64)

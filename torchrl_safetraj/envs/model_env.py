@@ -8,9 +8,11 @@ symbol (paper)         here
                        the caller's ``"observation"``
 :math:`x_{i,t+1}`      ``world_model`` on path ``path_id = i`` (Eq. 7): any module of
                        the world-model contract (docs/components.md)
-:math:`R(x_{i,t+1})`   ``("next", "reward")``: ``r + c`` with the penalty, else ``r``
-                       (Sec. IV-B, IV-C); summed over ``t`` and averaged over ``i``
-                       it is the Monte-Carlo return of Eq. 8
+:math:`r, c`           ``("next", "task_reward")`` and ``("next", "penalty")`` of the
+                       next state, always both; ``("next", "reward")`` is ``r + c``
+                       (``include_penalty``, default) or ``r`` (Sec. IV-B, IV-C). The
+                       loss composes ``R`` from the first two by its mode; summed
+                       over ``t`` and averaged over ``i`` it is the return of Eq. 8
 =====================  ========================================================
 
 The env never terminates: imagined rollouts run a fixed horizon and unsafe rows are flagged
@@ -54,8 +56,9 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         dtype: the dtype of every spec and of the pipeline; default: the world model's
             ``dtype`` attribute if it has one, else that of its first floating-point parameter
             or buffer.
-        include_penalty: reward ``r + c`` (default) or ``r``. :class:`PILCOLoss` overrides
-            this for the duration of its rollouts only, via :meth:`penalty`.
+        include_penalty: the env's ``"reward"`` is ``r + c`` (default) or ``r``, for anyone
+            rolling the env out as a TorchRL env. :class:`PILCOLoss` does not read it: it
+            composes its objective from ``"task_reward"`` and ``"penalty"``.
         reward_width: the width ``r`` is scored with; ``None`` (default) is the task's
             (the paper's). Set it, or use :meth:`widened`, to optimise a smoother surrogate
             with the same maximiser (:class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
@@ -80,7 +83,8 @@ class PathwiseModelEnv(ModelBasedEnvBase):
 
     State and observation keys: ``"observation"`` ``(P, D)`` and ``"path_id"`` ``(P,)``
     int64 in ``[0, Q)`` (both in the state spec too, so ``TransformedEnv.reset(td)`` forwards a caller's
-    start states). The reward ``(P, 1)`` is that of the *next* state.
+    start states). Observation-only keys: ``"task_reward"`` ``r`` and ``"penalty"`` ``c`` of
+    ``"observation"``, each ``(P, 1)``. The reward ``(P, 1)`` is that of the *next* state.
 
     Examples:
         >>> import torch
@@ -149,6 +153,8 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             **kw,
         )
         self.observation_spec = state.clone()
+        self.observation_spec["task_reward"] = Unbounded((P, 1), dtype=dtype, **kw)
+        self.observation_spec["penalty"] = Unbounded((P, 1), dtype=dtype, **kw)
         self.state_spec = state
         self.action_spec = Bounded(
             low=self.task.action_low.to(dtype).expand(P, U),
@@ -189,16 +195,6 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         self._drawn = True
 
     @contextmanager
-    def penalty(self, enabled: bool) -> Iterator[PathwiseModelEnv]:
-        """Context manager: sets :attr:`include_penalty`, restores the previous value on exit."""
-        previous = self.include_penalty
-        self.include_penalty = bool(enabled)
-        try:
-            yield self
-        finally:
-            self.include_penalty = previous
-
-    @contextmanager
     def widened(self, width: float | None) -> Iterator[PathwiseModelEnv]:
         """Context manager: sets :attr:`reward_width`, restores the previous value on exit."""
         previous = self.reward_width
@@ -208,10 +204,12 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         finally:
             self.reward_width = previous
 
-    def _reward(self, next_obs: torch.Tensor) -> torch.Tensor:
-        if self.include_penalty:
-            return self.task.total_reward(next_obs, width=self.reward_width)
-        return self.task.reward(next_obs, width=self.reward_width)
+    def _scores(self, obs: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``task_reward`` ``r`` (at the env's width) and ``penalty`` ``c`` of ``obs``."""
+        return {
+            "task_reward": self.task.reward(obs, width=self.reward_width),
+            "penalty": self.task.penalty(obs),
+        }
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self._drawn:
@@ -219,10 +217,15 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         wm = self.world_model
         next_obs = wm(tensordict.select(*wm.in_keys)).get(NEXT_OBSERVATION)
         done = torch.zeros(*tensordict.batch_size, 1, dtype=torch.bool, device=self.device)
+        scores = self._scores(next_obs)
+        reward = scores["task_reward"]
+        if self.include_penalty:
+            reward = reward + scores["penalty"]
         return TensorDict(
             observation=next_obs,
             path_id=tensordict.get("path_id"),
-            reward=self._reward(next_obs),
+            reward=reward,
+            **scores,
             done=done,
             terminated=done.clone(),
             batch_size=tensordict.batch_size,
@@ -255,6 +258,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         return TensorDict(
             observation=obs,
             path_id=path_id,
+            **self._scores(obs),
             done=done,
             terminated=done.clone(),
             batch_size=[P],

@@ -7,8 +7,8 @@ symbol (paper)         here
 Eq. 8                  ``J = 1/|K| sum_{i in K} sum_{t=1}^{T} R(x_{i,t})`` over the
                        kept trajectories ``K`` of ``P`` imagined ones (``R(x_0)`` does
                        not depend on the policy and is left out)
-:math:`R = r + c`      the model env's reward with its penalty on (modes ``"penalty"``,
-                       ``"rejection"``); ``r`` alone in mode ``"none"``
+:math:`R = r + c`      ``("next", "task_reward")`` plus ``("next", "penalty")`` (modes
+                       ``"penalty"``, ``"rejection"``); ``r`` alone in mode ``"none"``
 termination (IV-B)     mode ``"penalty"``: a trajectory's return stops at its first
                        violating state (that state's ``R`` counts), as the real episode
                        ends there
@@ -77,10 +77,10 @@ class PILCOLoss(LossModule):
         max_resample_attempts: redraws after a rollout in which every trajectory was
             rejected (the paper uses 10).
 
-    **How the mode sets the penalty.** The env's ``include_penalty`` is the env's own
-    default for anyone else who rolls it out; the loss never changes it permanently.
-    ``forward`` runs its rollouts inside ``env.penalty(mode != "none")``, which sets the
-    flag and restores the previous value on exit (even on error).
+    **How the mode sets the penalty.** The model env writes the task reward ``r`` and the
+    penalty ``c`` of every state as separate entries (keys ``task_reward`` and ``penalty``);
+    the loss adds them, or takes ``r`` alone in mode ``"none"``. It never changes the env:
+    the env's own ``"reward"`` (and ``include_penalty``) is for whoever else rolls it out.
 
     **Why penalty mode ends trajectories.** Past a bound the penalty bump is behind the
     trajectory, so a rollout that runs on would keep collecting reward outside the constraint
@@ -141,13 +141,17 @@ class PILCOLoss(LossModule):
 
         Attributes:
             observation: start states in the input tensordict. Defaults to ``"observation"``.
-            reward: the rollout's reward, read at ``("next", reward)``. Defaults to ``"reward"``.
+            task_reward: the task reward ``r`` of each next state, read at
+                ``("next", task_reward)``. Defaults to ``"task_reward"``.
+            penalty: the penalty ``c`` of each next state, read at ``("next", penalty)``
+                (not in mode ``"none"``). Defaults to ``"penalty"``.
             violated: the sticky flag of :class:`SafetyRejection`, read at
                 ``("next", violated)``. Defaults to ``"violated"``.
         """
 
         observation: NestedKey = "observation"
-        reward: NestedKey = "reward"
+        task_reward: NestedKey = "task_reward"
+        penalty: NestedKey = "penalty"
         violated: NestedKey = "violated"
 
     tensor_keys: _AcceptedKeys
@@ -243,9 +247,11 @@ class PILCOLoss(LossModule):
         return ~self._violated(rollout)[:, -1, 0]
 
     def _returns(self, rollout: TensorDictBase) -> torch.Tensor:
-        """``(P,)``: each trajectory's summed reward, ended at its first violation in mode
+        """``(P,)``: each trajectory's summed ``R``, ended at its first violation in mode
         ``"penalty"`` (a kept trajectory of mode ``"rejection"`` never violates)."""
-        rewards = rollout.get(("next", self.tensor_keys.reward))
+        rewards = rollout.get(("next", self.tensor_keys.task_reward))
+        if self.mode != "none":
+            rewards = rewards + rollout.get(("next", self.tensor_keys.penalty))
         if self.mode == "penalty":
             violated = self._violated(rollout)
             before = torch.cat([torch.zeros_like(violated[:, :1]), violated[:, :-1]], dim=1)
@@ -255,20 +261,19 @@ class PILCOLoss(LossModule):
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         start = self._start(tensordict)
         base = self._base_env
-        with base.penalty(self.mode != "none"):
-            rollout = self._rollout(start)
+        rollout = self._rollout(start)
+        kept = self._kept(rollout)
+        attempts = 0
+        # rejection mode: one host sync per rollout, not per step
+        while self.mode == "rejection" and attempts < self.max_resample_attempts:
+            if bool(kept.any()):
+                break
+            attempts += 1
+            # a reset redraws the paths itself, or picks other functions of a pool
+            if not base.resample_on_reset and base.pool_size == base.num_paths:
+                base.resample()
+            rollout = self._rollout(self._start(None))
             kept = self._kept(rollout)
-            attempts = 0
-            # rejection mode: one host sync per rollout, not per step
-            while self.mode == "rejection" and attempts < self.max_resample_attempts:
-                if bool(kept.any()):
-                    break
-                attempts += 1
-                # a reset redraws the paths itself, or picks other functions of a pool
-                if not base.resample_on_reset and base.pool_size == base.num_paths:
-                    base.resample()
-                rollout = self._rollout(self._start(None))
-                kept = self._kept(rollout)
         returns = self._returns(rollout)
         dtype = returns.dtype
         num_kept = kept.sum()
