@@ -14,10 +14,12 @@ Trainer stage:
 3. ``pre_optim_steps``: ``ModelRefit`` fits the dynamics model on all data (``GPDynamics``, or
    ``EnsembleDynamics`` with ``--world-model ensemble``) and redraws the ``P`` paths of the
    imagined env, a ``PathwiseModelEnv`` whose trajectories ``SafetyRejection`` flags;
-4. ``optim_steps_per_batch=K`` steps of ``PolicyStepper`` (TorchRL's default step, clipped,
-   undoing a step that keeps no imagined trajectory) on ``PILCOLoss`` with Adam, each followed
-   by ``LRDecay`` (``post_optim``); an update that keeps none from its start restarts from
-   ``LastSafePolicy``, the last policy that ran a real episode without violation;
+4. ``optim_steps_per_batch=K`` steps of ``PolicyStepper`` (TorchRL's default step, clipped)
+   on ``PILCOLoss`` with Adam. ``UpdateGuard`` undoes a step that keeps no imagined trajectory
+   and ends an update that keeps none for a few steps in a row; one that keeps none from its
+   start restarts from ``LastSafePolicy``, the last policy that ran a real episode without
+   violation. TorchRL's ``LRSchedulerHook`` decays the learning rate after every step;
+   ``ModelRefit`` restarts it before every update;
 5. ``post_steps``: ``UpdateWeights`` hands the new policy to the collector; ``post_steps_log``:
    ``PolicyEvaluation`` puts the update's stats into the next episode's row.
 
@@ -54,14 +56,16 @@ from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
     LastSafePolicy,
-    LRDecay,
     ModelRefit,
     PolicyEvaluation,
     PolicyStepper,
     RunState,
-    UpdateStats,
+    UpdateGuard,
     WarmupPolicy,
+    make_lr_schedule,
+    restart_lr_schedule,
 )
+from torchrl_safetraj.trainers.metrics import UpdateStats
 
 
 @dataclass
@@ -148,16 +152,17 @@ def main(cfg: Config) -> list[dict]:
             f"expected return {row['expected_return']:7.3f}"
         )
 
-    lr_decay = LRDecay(optimizer, lr=cfg.lr, decay=cfg.lr_decay, steps=cfg.policy_steps)
+    lr_schedule = make_lr_schedule(optimizer, decay=cfg.lr_decay, steps=cfg.policy_steps)
     refit = ModelRefit(
         state=state, model=model, replay_buffer=buffer, model_env=model_env, task=task,
-        fixed_samples=False, skip_patience=3, stats=stats,
-        on_start=lambda fit_s: lr_decay.reset(), fallback=safe_policy.restore,
+        fixed_samples=False, stats=stats, on_start=lambda fit_s: restart_lr_schedule(lr_schedule),
     )  # fmt: skip
+    guard = UpdateGuard(stats, policy.parameters(), skip_patience=3, fallback=safe_policy.restore)
     trainer.register_op("batch_process", ReplayBufferTrainer(buffer).extend)
     EpisodeLog(state=state, task=task, write=write).register(trainer)
     refit.register(trainer)
-    lr_decay.register(trainer)
+    guard.register(trainer)  # after the refit's start states, before the schedule
+    lr_schedule.register(trainer)
     UpdateWeights(collector, update_weights_interval=1).register(trainer)
     PolicyEvaluation(state=state, refit=refit, stats=stats).register(trainer)
     trainer.train()

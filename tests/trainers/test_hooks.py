@@ -14,18 +14,19 @@ from torchrl_safetraj.models.world_model import GPWorldModel
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
-    METRIC_COLUMNS,
     EpisodeLog,
     LastSafePolicy,
-    LRDecay,
     ModelRefit,
     PolicyEvaluation,
     PolicyStepper,
     RewardWidthSchedule,
     RunState,
-    UpdateStats,
+    UpdateGuard,
     WarmupPolicy,
+    make_lr_schedule,
+    restart_lr_schedule,
 )
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UpdateStats
 
 
 def _loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
@@ -167,65 +168,73 @@ class _FractionTrainer(_ThresholdTrainer):
         )
 
 
+def _guarded_steps(trainer, stats: UpdateStats, guard: UpdateGuard, steps: int) -> list[float]:
+    """``steps`` policy steps in the Trainer's order: guard, step, guard; the values after."""
+    stepper = PolicyStepper(stats)
+    values = []
+    for _ in range(steps):
+        guard.before_step(TensorDict())
+        stepper.step(trainer, TensorDict())
+        guard.after_step()
+        values.append(float(trainer.param.detach()))
+    return values
+
+
 @pytest.mark.parametrize(
     ("min_kept_fraction", "expected"),
     [(0.0, [0.5, 0.9, 1.3, 0.9]), (0.5, [0.5, 0.9, 0.5, 0.9])],
 )
-def test_stepper_undoes_a_step_below_the_kept_fraction(min_kept_fraction, expected):
+def test_guard_undoes_a_step_below_the_kept_fraction(min_kept_fraction, expected):
     param = torch.nn.Parameter(torch.tensor([0.1]))
-    trainer = _FractionTrainer(param)
-    stepper = PolicyStepper(UpdateStats(), min_kept_fraction=min_kept_fraction)
-    values = []
-    for _ in range(4):
-        stepper.step(trainer, TensorDict())
-        values.append(float(param.detach()))
+    stats = UpdateStats()
+    guard = UpdateGuard(stats, [param], skip_patience=5, min_kept_fraction=min_kept_fraction)
+    values = _guarded_steps(_FractionTrainer(param), stats, guard, 4)
     # kept 0.9 at 0.1 -> 0.5 (kept 0.5) -> 0.9 (kept 0.1): below 0.5, back to 0.5; with no
     # threshold 0.9 counts, and 1.3 (kept 0) goes back to 0.9
     assert values == pytest.approx(expected, abs=1e-5)
 
 
-def test_stepper_rejects_a_bad_min_kept_fraction():
+def test_guard_rejects_a_bad_min_kept_fraction():
     with pytest.raises(ValueError, match=r"min_kept_fraction must be in \[0, 1\), got 1.0"):
-        PolicyStepper(UpdateStats(), min_kept_fraction=1.0)
+        UpdateGuard(UpdateStats(), [], skip_patience=3, min_kept_fraction=1.0)
 
 
-def test_stepper_undoes_a_step_into_the_all_rejected_region():
+def test_guard_undoes_a_step_into_the_all_rejected_region():
     param = torch.nn.Parameter(torch.tensor([0.5]))
-    trainer = _ThresholdTrainer(param)
     stats = UpdateStats()
-    stepper = PolicyStepper(stats)
-    values = []
-    for _ in range(4):
-        stepper.step(trainer, TensorDict())
-        values.append(float(param.detach()))
+    guard = UpdateGuard(stats, [param], skip_patience=5)
+    values = _guarded_steps(_ThresholdTrainer(param), stats, guard, 4)
     # 0.5 kept -> 0.9; 0.9 kept -> 1.3; 1.3 keeps nothing -> back to 0.9, the last value
     # that kept some; 0.9 kept -> 1.3 again
     assert values == pytest.approx([0.9, 1.3, 0.9, 1.3], abs=1e-5)
     assert stats.skipped == 1
 
 
-def test_stepper_forgets_the_previous_update_at_the_first_step():
+def test_guard_forgets_the_previous_update_at_the_first_step():
     param = torch.nn.Parameter(torch.tensor([0.5]))
     trainer = _ThresholdTrainer(param)
     stats = UpdateStats()
-    stepper = PolicyStepper(stats)
-    stepper.step(trainer, TensorDict())  # 0.5 kept -> 0.9
+    guard = UpdateGuard(stats, [param], skip_patience=5)
+    _guarded_steps(trainer, stats, guard, 1)  # 0.5 kept -> 0.9
     stats.reset()  # a new update (ModelRefit resets the statistics)
     with torch.no_grad():
         param.fill_(2.0)  # rejected from the start: nothing of this update to go back to
-    stepper.step(trainer, TensorDict())
-    assert float(param.detach()) == 2.0 and stats.skipped == 1
+    assert _guarded_steps(trainer, stats, guard, 1) == [2.0] and stats.skipped == 1
 
 
-def test_lr_decay_reaches_the_factor_after_k_steps_and_resets():
+def test_lr_schedule_reaches_the_factor_after_k_steps_and_restarts():
     param = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.Adam([param], lr=0.01)
-    decay = LRDecay(optimizer, lr=0.01, decay=0.1, steps=20)
+    hook = make_lr_schedule(optimizer, decay=0.1, steps=20)
     for _ in range(20):
-        decay()
+        optimizer.step()  # no gradient: only the order the scheduler expects
+        hook()
     assert optimizer.param_groups[0]["lr"] == pytest.approx(0.001, rel=1e-9)
-    decay.reset()
+    restart_lr_schedule(hook)
     assert optimizer.param_groups[0]["lr"] == 0.01
+    optimizer.step()
+    hook()
+    assert optimizer.param_groups[0]["lr"] == pytest.approx(0.01 * 0.1 ** (1 / 20), rel=1e-9)
 
 
 def _model_env(make_linear_gp, box_task) -> PathwiseModelEnv:
@@ -284,35 +293,43 @@ def test_warmup_policy_is_random_then_the_actor():
     assert policy(td.clone())["action"].item() == 3.0
 
 
-def _refit(state: RunState, fallback=None) -> tuple[ModelRefit, UpdateStats]:
-    """A ModelRefit for its ``start_states`` alone (no GP, buffer or env needed), patience 2."""
+def _refit(state: RunState) -> tuple[ModelRefit, UpdateStats]:
+    """A ModelRefit for its ``start_states`` alone (no model, buffer or env needed)."""
     stats = UpdateStats()
     refit = ModelRefit(
-        state=state,
-        model=None,
-        replay_buffer=None,
-        model_env=None,
-        task=get_task("cartpole"),
-        fixed_samples=False,
-        skip_patience=2,
-        stats=stats,
-        fallback=fallback,
-    )
+        state=state, model=None, replay_buffer=None, model_env=None, task=get_task("cartpole"),
+        fixed_samples=False, stats=stats,
+    )  # fmt: skip
     refit.start = TensorDict(batch_size=[4])
     return refit, stats
 
 
 def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
     state = RunState(random_episodes=1, episodes=1)
-    refit, stats = _refit(state)
+    refit, _ = _refit(state)
     with pytest.raises(StopIteration):  # still collecting the random episode
         refit.start_states(TensorDict())
     state.episodes_done = 1
     assert refit.start_states(TensorDict()).batch_size == (4,)
-    for _ in range(2):
-        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+
+
+def _guard(fallback=None) -> tuple[UpdateGuard, UpdateStats]:
+    """An UpdateGuard for its patience and fall-back alone (no parameters), patience 2."""
+    stats = UpdateStats()
+    return UpdateGuard(stats, [], skip_patience=2, fallback=fallback), stats
+
+
+def test_guard_ends_the_update_after_patience_skipped_steps_in_a_row():
+    guard, stats = _guard()
+    batch = TensorDict(batch_size=[4])
+    assert guard.before_step(batch) is batch
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(_loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))  # the run resets
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    guard.before_step(batch)
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):  # two skipped steps in a row
-        refit.start_states(TensorDict())
+        guard.before_step(batch)
 
 
 def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
@@ -333,37 +350,31 @@ def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
     assert copy.restore() and torch.equal(copy.policy.weight, torch.ones(1, 2))
 
 
-def _refit_with_fallback(fallback):
-    state = RunState(random_episodes=1, episodes=2)
-    state.episodes_done = 1  # the update after the random episode
-    return _refit(state, fallback)
-
-
-def test_start_states_fall_back_once_when_the_update_kept_nothing():
+def test_guard_falls_back_once_when_the_update_kept_nothing():
     calls = []
-    refit, stats = _refit_with_fallback(lambda: calls.append(1) or True)
+    guard, stats = _guard(lambda: calls.append(1) or True)
     for _ in range(2):
         stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
-    assert refit.start_states(TensorDict()).batch_size == (4,)  # fell back, goes on
+    guard.before_step(TensorDict())  # fell back, goes on
     assert calls == [1] and stats.summary()["safe_fallbacks"] == 1
     for _ in range(2):
         stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):  # the restored policy is rejected too: once only
-        refit.start_states(TensorDict())
+        guard.before_step(TensorDict())
     assert calls == [1]
 
 
 @pytest.mark.parametrize("restored", [True, False])
-def test_start_states_do_not_fall_back_after_a_kept_step_or_without_a_safe_policy(restored):
+def test_guard_does_not_fall_back_after_a_kept_step_or_without_a_safe_policy(restored):
     calls = []
-    refit, stats = _refit_with_fallback(lambda: calls.append(1) or False)
-    if restored:  # a kept step: PolicyStepper's undo applies, not the fallback
-        refit.fallback = lambda: calls.append(1) or True
+    guard, stats = _guard(lambda: calls.append(1) or False)
+    if restored:  # a kept step: the undo applies, not the fallback
+        guard.fallback = lambda: calls.append(1) or True
         stats.add(_loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))
     for _ in range(2):
         stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):
-        refit.start_states(TensorDict())
+        guard.before_step(TensorDict())
     assert calls == ([] if restored else [1]) and stats.safe_fallbacks == 0
 
 

@@ -11,7 +11,7 @@ from torchrl.record.loggers import CSVLogger, TensorboardLogger
 
 import torchrl_safetraj.trainers.logging as run_logging
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 

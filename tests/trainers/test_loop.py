@@ -27,8 +27,8 @@ import torchrl_safetraj.trainers.loop as loop
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import evaluation_metrics, make_real_env
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
 from torchrl_safetraj.trainers.loop import Run, load_policy
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 TINY = dict(episodes=2, policy_steps=3, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20)
@@ -380,6 +380,7 @@ def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, t
     for path in (copy.checkpoint_path, copy.previous_checkpoint_path):
         manifest = json.loads((path / "manifest.json").read_text())
         manifest["components"].pop("trainer_module.update_progress")
+        manifest["components"].pop("trainer_module.lr_scheduler")  # LRDecay kept no state
         (path / "manifest.json").write_text(json.dumps(manifest))
         (path / "files.json").unlink()
     session = Run(dataclasses.replace(config, episodes=3), copy, resume=True)

@@ -10,7 +10,7 @@ import pytest
 
 from torchrl_safetraj.trainers import plots
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.plots import episode_table, plot_runs
 from torchrl_safetraj.trainers.run_dir import RunDir
 

@@ -18,7 +18,7 @@ from torchrl.checkpoint._checkpoint import StateDictCheckpointAdapter
 
 import torchrl_safetraj.trainers.run_dir as run_dir
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 

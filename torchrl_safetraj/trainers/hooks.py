@@ -8,19 +8,25 @@ Trainer stage               here
 ``batch_process``           ``ReplayBufferTrainer.extend``: the episode joins the data
 ``pre_steps_log``           :class:`EpisodeLog`: score the episode, write its metrics row
 ``pre_optim_steps``         :class:`ModelRefit`: refit the dynamics model on all data, redraw
-                            the paths (and start states), reset the learning rate
-``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input
+                            the paths (and start states); its ``on_start`` restarts the
+                            learning-rate schedule (:func:`restart_lr_schedule`)
+``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input;
+                            :meth:`UpdateGuard.before_step`: patience, fall-back
 ``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
-``post_optim``              :class:`LRDecay`: exponential decay over the K steps
+``post_optim``              :meth:`UpdateGuard.after_step`: undo a step that kept too little;
+                            TorchRL's ``LRSchedulerHook`` (:func:`make_lr_schedule`):
+                            exponential decay over the K steps
 ``post_steps``              ``UpdateWeights``: the collector runs the new policy
 ``post_steps_log``          :class:`PolicyEvaluation`: time the update, score the new policy
                             on real rollouts, plots, GIF
 ==========================  ====================================================================
 
-Two rules keep rejection sampling from freezing the policy where every imagined trajectory
-is rejected: :class:`PolicyStepper` undoes a step that leads there, and an update rejected
-from its first step restarts from :class:`LastSafePolicy` (the last learned policy that ran
-a real episode without violation).
+The hooks share one record, the update's :class:`~.metrics.UpdateStats`: the stepper writes
+each step's loss outputs into it, the guard reads them, the evaluation summarises them.
+:class:`UpdateGuard` keeps rejection sampling from freezing the policy where every imagined
+trajectory is rejected: it undoes a step that leads there, and an update rejected from its
+first step restarts from :class:`LastSafePolicy` (the last learned policy that ran a real
+episode without violation).
 
 The first ``J`` episodes are collected by :class:`WarmupPolicy` with uniform random actions
 (they pre-train the GP); no policy step runs until they are in. After the last episode no
@@ -38,40 +44,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import optim
-from torchrl.trainers import DefaultOptimizationStepper, Trainer, TrainerHookBase
+from torch.optim.lr_scheduler import ExponentialLR
+from torchrl.trainers import (
+    DefaultOptimizationStepper,
+    LRSchedulerHook,
+    Trainer,
+    TrainerHookBase,
+)
 
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.evaluate import episode_metrics
-
-#: columns of metrics.csv, in order (docs/train.md describes each).
-METRIC_COLUMNS = (
-    "episode",
-    "phase",
-    "return",
-    "task_return",
-    "violation",
-    "success",
-    "holds_at_end",
-    "final_distance",
-    "env_steps",
-    "total_env_steps",
-    "wall_time_s",
-    "expected_return",
-    "success_rate",
-    "violation_rate",
-    "eval_task_return",
-    "eval_final_distance",
-    "frac_rejected",
-    "resample_attempts",
-    "skipped_updates",
-    "safe_fallbacks",
-    "grad_norm",
-    "nonfinite_grads",
-    "model_fit_s",
-    "policy_opt_s",
-    "num_data",
-)
-_UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]
+from torchrl_safetraj.trainers.metrics import UPDATE_COLUMNS, UpdateStats
 
 
 class RunState(TrainerHookBase):
@@ -157,51 +140,6 @@ class WarmupPolicy(TensorDictModuleBase):
         return self.actor(tensordict)
 
 
-class UpdateStats:
-    """Accumulates the PILCO loss outputs of one policy update (K steps)."""
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self) -> None:
-        self.steps = 0
-        self.skipped = 0
-        self.consecutive_skipped = 0
-        self.safe_fallbacks = 0
-        self.expected_return = math.nan
-        self.frac_rejected = 0.0
-        self.resample_attempts = 0.0
-        self.grad_norm = 0.0
-        self.nonfinite_grads = 0
-
-    def add(self, out: TensorDictBase) -> None:
-        self.steps += 1
-        kept = float(out["num_kept"])
-        self.skipped += kept == 0
-        self.consecutive_skipped = self.consecutive_skipped + 1 if kept == 0 else 0
-        if kept > 0:
-            self.expected_return = float(out["expected_return"])
-        self.frac_rejected += float(out["frac_rejected"])
-        self.resample_attempts += float(out["resample_attempts"])
-        norm = float(out["grad_norm"])
-        if math.isfinite(norm):
-            self.grad_norm += norm
-        else:
-            self.nonfinite_grads += 1
-
-    def summary(self) -> dict[str, float]:
-        n = max(self.steps, 1)
-        return {
-            "expected_return": self.expected_return,
-            "frac_rejected": self.frac_rejected / n,
-            "resample_attempts": self.resample_attempts,
-            "skipped_updates": self.skipped,
-            "safe_fallbacks": self.safe_fallbacks,
-            "grad_norm": self.grad_norm / max(self.steps - self.nonfinite_grads, 1),
-            "nonfinite_grads": self.nonfinite_grads,
-        }
-
-
 class ModelRefit(TrainerHookBase):
     """Before the policy steps: refit the dynamics model on all data, redraw paths and starts.
 
@@ -213,15 +151,9 @@ class ModelRefit(TrainerHookBase):
         model_env: the imagined env (a ``PathwiseModelEnv``, possibly transformed).
         task: the task (its initial-state distribution).
         fixed_samples: one draw of paths and start states for all K steps.
-        skip_patience: end the update after this many consecutive skipped steps (every
-            imagined trajectory rejected, even after re-sampling): without a gradient the
-            policy cannot change, so the next real episode's data is the way forward.
-        stats: the update's :class:`UpdateStats`, reset here.
-        on_start: called with the fit time once the model is ready (progress display).
-        fallback: called once per update when its first ``skip_patience`` steps kept no
-            trajectory (the model rejects the current policy from every start); returns
-            whether it replaced the policy (e.g. :meth:`LastSafePolicy.restore`), in which
-            case the update goes on from the replacement instead of ending.
+        stats: the update's :class:`~.metrics.UpdateStats`, reset here.
+        on_start: called with the fit time once the model is ready (e.g. to restart the
+            learning-rate schedule, :func:`restart_lr_schedule`, and the progress display).
     """
 
     def __init__(
@@ -233,10 +165,8 @@ class ModelRefit(TrainerHookBase):
         model_env,
         task: Task,
         fixed_samples: bool,
-        skip_patience: int,
         stats: UpdateStats,
         on_start: Callable[[float], None] | None = None,
-        fallback: Callable[[], bool] | None = None,
     ) -> None:
         self.state = state
         self.model = model
@@ -245,10 +175,8 @@ class ModelRefit(TrainerHookBase):
         self.base_env = model_env.base_env if hasattr(model_env, "base_env") else model_env
         self.task = task
         self.fixed_samples = fixed_samples
-        self.skip_patience = skip_patience
         self.stats = stats
         self.on_start = on_start
-        self.fallback = fallback
         self.start: TensorDict | None = None
         self.started = 0.0
 
@@ -275,26 +203,12 @@ class ModelRefit(TrainerHookBase):
         """The loss input of a policy step.
 
         Raises:
-            StopIteration: when no update follows this episode, or after ``skip_patience``
-                consecutive skipped steps that ``fallback`` does not resolve (the Trainer's
-                signal to end the optimisation loop; a ``None`` would pass the episode itself
-                on).
+            StopIteration: when no update follows this episode (the Trainer's signal to end
+                the optimisation loop; a ``None`` would pass the episode itself on).
         """
-        stats = self.stats
         if not self.state.updating:
             raise StopIteration
-        if stats.consecutive_skipped >= self.skip_patience:
-            nothing_kept = stats.skipped == stats.steps
-            if not (nothing_kept and stats.safe_fallbacks == 0 and self._fall_back()):
-                raise StopIteration
         return self.start.clone()
-
-    def _fall_back(self) -> bool:
-        if self.fallback is None or not self.fallback():
-            return False
-        self.stats.safe_fallbacks += 1
-        self.stats.consecutive_skipped = 0
-        return True
 
     def register(self, trainer: Trainer, name: str = "model_refit") -> None:
         trainer.register_op("pre_optim_steps", self)
@@ -344,49 +258,20 @@ class PolicyStepper(DefaultOptimizationStepper):
 
     A step whose gradient norm is not finite (a 50-step pathwise gradient can overflow)
     drops the gradient instead of letting ``clip_grad_norm_`` turn every parameter into NaN:
-    Adam then skips the step. Such steps are counted in ``nonfinite_grads``.
-
-    **No step leaves the policy where every imagined trajectory is rejected.** The rejection
-    estimator averages the kept trajectories only, so an Adam step can move the policy to
-    parameters whose rollouts (re-draws included) keep none; from there no gradient exists
-    and, without this rule, the rest of the update and every later one are skipped (measured
-    on the cart-pole: docs/train.md). When a step keeps no trajectory, the parameters go back
-    to the last ones of this update whose rollout kept some, and the next step starts from
-    there with fresh samples. The first step of an update (``stats.steps == 0``) forgets the
-    previous update's parameters.
-
-    With ``min_kept_fraction > 0`` the same rule also undoes a step whose rollout keeps fewer
-    than that fraction of its imagined trajectories. The estimator is blind to how many it
-    drops, so a policy that the model predicts to violate from most starts can still score
-    high on the few lucky draws it keeps; on the cart-pole such policies broke the bound in
-    the real episode that followed (docs/notes/2026-12-17-reward-width.md). The threshold is a
-    chance constraint on the model's predicted violation rate; it changes which parameters
-    are kept, never which trajectories the estimate averages.
+    Adam then skips the step. Such steps are counted in ``nonfinite_grads``. What to do
+    about a step whose rollout kept no trajectory is :class:`UpdateGuard`'s business.
 
     Args:
-        stats: where each step's outputs go.
+        stats: where each step's outputs go (:class:`~.metrics.UpdateStats`).
         on_step: called with each step's detached outputs (progress display).
-
-    Keyword Args:
-        min_kept_fraction: in ``[0, 1)``; ``0`` (default) undoes only steps that keep nothing.
     """
 
     def __init__(
-        self,
-        stats: UpdateStats,
-        on_step: Callable[[TensorDictBase], None] | None = None,
-        *,
-        min_kept_fraction: float = 0.0,
+        self, stats: UpdateStats, on_step: Callable[[TensorDictBase], None] | None = None
     ) -> None:
         super().__init__(loss_components=["loss_objective"])
-        if not 0.0 <= min_kept_fraction < 1.0:
-            raise ValueError(
-                f"PolicyStepper: min_kept_fraction must be in [0, 1), got {min_kept_fraction!r}."
-            )
         self.stats = stats
         self.on_step = on_step
-        self.min_kept_fraction = min_kept_fraction
-        self._last_kept: list[torch.Tensor] | None = None
 
     def _compute_and_clip_grad_norm(
         self, optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
@@ -402,18 +287,7 @@ class PolicyStepper(DefaultOptimizationStepper):
         return norm
 
     def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
-        params = [p for group in trainer.optimizer.param_groups for p in group["params"]]
-        if self.stats.steps == 0:
-            self._last_kept = None
-        evaluated = [p.detach().clone() for p in params]
         out = super().step(trainer, sub_batch)
-        kept_fraction = 1.0 - float(out["frac_rejected"])  # of the last (re-drawn) rollout
-        if float(out["num_kept"]) > 0 and kept_fraction >= self.min_kept_fraction:
-            self._last_kept = evaluated
-        elif self._last_kept is not None:
-            with torch.no_grad():
-                for param, kept in zip(params, self._last_kept, strict=True):
-                    param.copy_(kept)
         # TorchRL stores the norm with torch.tensor(float): float32, so a finite float64 norm
         # above 3e38 (panda, 50 steps) would read as inf; keep it in float64
         out["grad_norm"] = torch.tensor(self._norm, dtype=torch.float64)
@@ -423,27 +297,125 @@ class PolicyStepper(DefaultOptimizationStepper):
         return out
 
 
-class LRDecay(TrainerHookBase):
-    """Exponential learning-rate decay by ``decay`` over the ``steps`` policy steps.
+class UpdateGuard(TrainerHookBase):
+    """Keeps rejection sampling from freezing the policy where no imagined trajectory is kept.
 
-    :meth:`reset` restores ``lr`` (called before every update).
+    The rejection estimator averages the kept trajectories only, so nothing in it stops an
+    Adam step from moving the policy to parameters whose rollouts (re-draws included) keep
+    none; from there no gradient exists, and without these rules the rest of the update and
+    every later one are skipped (measured on the cart-pole: docs/train.md). Three rules:
+
+    - **Undo** (after each step, ``post_optim``): a step whose rollout kept no trajectory, or
+      fewer than a fraction ``min_kept_fraction`` of them, is undone: the parameters go back
+      to the last ones of this update whose rollout kept enough, and the next step starts
+      there with fresh samples. The estimator is blind to how many trajectories it drops,
+      so a policy the model predicts to violate from most starts can still score high on
+      its few lucky draws; on the cart-pole such policies broke the bound in the next real
+      episode (docs/notes/2026-12-17-reward-width.md). The threshold is a chance constraint
+      on the predicted violation rate: it changes which parameters are kept, never which
+      trajectories the estimate averages. An update's first step forgets the previous one.
+    - **Patience** (before each step, ``process_optim_batch``): after ``skip_patience``
+      steps in a row that kept nothing the update ends, since without a gradient the policy
+      cannot change and only the next real episode's data can help.
+    - **Fall-back**: if nothing at all was kept when patience runs out, ``fallback`` is
+      called once per update (e.g. :meth:`LastSafePolicy.restore`, the last policy the real
+      system showed to be safe); if it replaced the policy, the update goes on from there.
+
+    Args:
+        stats: the update's :class:`~.metrics.UpdateStats` (read; the fall-backs counted).
+        params: the policy parameters the undo restores.
+
+    Keyword Args:
+        skip_patience: steps in a row without a kept trajectory before the update ends.
+        min_kept_fraction: in ``[0, 1)``; ``0`` (default) undoes only steps that keep nothing.
+        fallback: see above; ``None``: the update just ends.
     """
 
-    def __init__(self, optimizer: optim.Optimizer, *, lr: float, decay: float, steps: int):
-        self.optimizer = optimizer
-        self.lr = lr
-        self.gamma = decay ** (1.0 / max(steps, 1))
+    def __init__(
+        self,
+        stats: UpdateStats,
+        params,
+        *,
+        skip_patience: int,
+        min_kept_fraction: float = 0.0,
+        fallback: Callable[[], bool] | None = None,
+    ) -> None:
+        if not 0.0 <= min_kept_fraction < 1.0:
+            raise ValueError(
+                f"UpdateGuard: min_kept_fraction must be in [0, 1), got {min_kept_fraction!r}."
+            )
+        self.stats = stats
+        self.params = list(params)
+        self.skip_patience = skip_patience
+        self.min_kept_fraction = min_kept_fraction
+        self.fallback = fallback
+        self.last_kept: list[torch.Tensor] | None = None  # the undo point
+        self._evaluated: list[torch.Tensor] = []
 
-    def reset(self) -> None:
-        for group in self.optimizer.param_groups:
-            group["lr"] = self.lr
+    def before_step(self, batch: TensorDictBase) -> TensorDictBase:
+        """Ends the update when patience is out (``StopIteration``), else records the
+        parameters the coming step evaluates; passes ``batch`` on."""
+        stats = self.stats
+        if stats.steps == 0:
+            self.last_kept = None
+        if stats.consecutive_skipped >= self.skip_patience:
+            nothing_kept = stats.skipped == stats.steps
+            if not (nothing_kept and stats.safe_fallbacks == 0 and self._fall_back()):
+                raise StopIteration
+        self._evaluated = [p.detach().clone() for p in self.params]
+        return batch
 
-    def __call__(self) -> None:
-        for group in self.optimizer.param_groups:
-            group["lr"] *= self.gamma
+    def after_step(self) -> None:
+        """Keeps the evaluated parameters as the undo point, or undoes the step."""
+        stats = self.stats
+        if stats.last_num_kept > 0 and stats.last_kept_fraction >= self.min_kept_fraction:
+            self.last_kept = self._evaluated
+        elif self.last_kept is not None:
+            with torch.no_grad():
+                for param, kept in zip(self.params, self.last_kept, strict=True):
+                    param.copy_(kept)
 
-    def register(self, trainer: Trainer, name: str = "lr_decay") -> None:
-        trainer.register_op("post_optim", self)
+    def _fall_back(self) -> bool:
+        if self.fallback is None or not self.fallback():
+            return False
+        self.stats.safe_fallbacks += 1
+        self.stats.consecutive_skipped = 0
+        return True
+
+    def register(self, trainer: Trainer, name: str = "update_guard") -> None:
+        """Register after :class:`ModelRefit` (its start states come first) and before
+        other ``post_optim`` hooks (they then see the undone parameters)."""
+        trainer.register_op("process_optim_batch", self.before_step)
+        trainer.register_op("post_optim", self.after_step)
+
+
+def make_lr_schedule(optimizer: optim.Optimizer, *, decay: float, steps: int) -> LRSchedulerHook:
+    """TorchRL's :class:`~torchrl.trainers.LRSchedulerHook` on an ``ExponentialLR``: the
+    learning rate falls by ``decay`` over ``steps`` policy steps (stepped after each,
+    ``interval="optim"``). Call :func:`restart_lr_schedule` at the start of every update.
+
+    Examples:
+        >>> param = torch.nn.Parameter(torch.zeros(1))
+        >>> optimizer = torch.optim.Adam([param], lr=0.01)
+        >>> hook = make_lr_schedule(optimizer, decay=0.1, steps=2)
+        >>> for _ in range(2):  # a policy step, then the schedule
+        ...     optimizer.step()
+        ...     hook()
+        >>> round(optimizer.param_groups[0]["lr"], 6)
+        0.001
+        >>> restart_lr_schedule(hook); optimizer.param_groups[0]["lr"]
+        0.01
+    """
+    gamma = decay ** (1.0 / max(steps, 1))
+    return LRSchedulerHook(ExponentialLR(optimizer, gamma), interval="optim")
+
+
+def restart_lr_schedule(hook: LRSchedulerHook) -> None:
+    """Puts ``hook``'s schedule back at its first step: every group at its initial rate."""
+    scheduler = hook.scheduler
+    scheduler.last_epoch = 0
+    for group, lr in zip(scheduler.optimizer.param_groups, scheduler.base_lrs, strict=True):
+        group["lr"] = lr
 
 
 class RewardWidthSchedule(TrainerHookBase):
@@ -521,7 +493,7 @@ class EpisodeLog(TrainerHookBase):
     Args:
         state: the :class:`RunState`.
         task: the task.
-        write: called with each row (a dict over :data:`METRIC_COLUMNS`).
+        write: called with each row (a dict over :data:`~.metrics.METRIC_COLUMNS`).
     """
 
     def __init__(self, *, state: RunState, task: Task, write: Callable[[dict], None]) -> None:
@@ -538,7 +510,7 @@ class EpisodeLog(TrainerHookBase):
         state.total_env_steps += row["env_steps"]
         row["total_env_steps"] = state.total_env_steps
         row["wall_time_s"] = state.wall_time()
-        for key in _UPDATE_COLUMNS:
+        for key in UPDATE_COLUMNS:
             row[key] = state.update.get(key, math.nan)
         state.episodes_done += 1
         state.update = {}
@@ -559,7 +531,7 @@ class PolicyEvaluation(TrainerHookBase):
     Args:
         state: the :class:`RunState`.
         refit: the :class:`ModelRefit` hook (start time of the update).
-        stats: the update's :class:`UpdateStats`.
+        stats: the update's :class:`~.metrics.UpdateStats`.
         evaluate: called with the index of the episode the new policy will run next; returns
             the columns it scores the policy with (e.g.
             :func:`~torchrl_safetraj.trainers.evaluate.evaluation_metrics`: success and
@@ -587,11 +559,11 @@ class PolicyEvaluation(TrainerHookBase):
         self.state.update.update(self.stats.summary())
         if self.evaluate is not None:
             columns = self.evaluate(self.state.next_episode)
-            unknown = sorted(set(columns) - set(_UPDATE_COLUMNS))
+            unknown = sorted(set(columns) - set(UPDATE_COLUMNS))
             if unknown:
                 raise ValueError(
                     f"PolicyEvaluation: evaluate returned {unknown}, which are not update "
-                    f"columns of METRIC_COLUMNS; expected some of {list(_UPDATE_COLUMNS)} (add a "
+                    f"columns of METRIC_COLUMNS; expected some of {list(UPDATE_COLUMNS)} (add a "
                     "new column to METRIC_COLUMNS after 'expected_return')."
                 )
             self.state.update.update(columns)
@@ -601,15 +573,15 @@ class PolicyEvaluation(TrainerHookBase):
 
 
 __all__ = [
-    "METRIC_COLUMNS",
     "EpisodeLog",
     "LastSafePolicy",
-    "LRDecay",
     "ModelRefit",
     "PolicyEvaluation",
     "PolicyStepper",
     "RewardWidthSchedule",
     "RunState",
-    "UpdateStats",
+    "UpdateGuard",
     "WarmupPolicy",
+    "make_lr_schedule",
+    "restart_lr_schedule",
 ]

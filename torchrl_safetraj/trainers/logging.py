@@ -21,7 +21,7 @@ import torch
 from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger, WandbLogger
 
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 PROJECT = "torchrl-safetraj"

@@ -57,16 +57,18 @@ from torchrl_safetraj.trainers.evaluate import (
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
     LastSafePolicy,
-    LRDecay,
     ModelRefit,
     PolicyEvaluation,
     PolicyStepper,
     RewardWidthSchedule,
     RunState,
-    UpdateStats,
+    UpdateGuard,
     WarmupPolicy,
+    make_lr_schedule,
+    restart_lr_schedule,
 )
 from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
+from torchrl_safetraj.trainers.metrics import UpdateStats
 from torchrl_safetraj.trainers.plots import plot_runs
 from torchrl_safetraj.trainers.progress import Progress
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
@@ -242,30 +244,32 @@ class UpdateProgress(TrainerHookBase):
     A checkpoint is written after every episode, before its update, every
     ``checkpoint_interval`` seconds inside the update and after it. This records which of
     these it is, and what continuing an update needs: the steps done, their
-    :class:`~.hooks.UpdateStats`, the seconds spent, the start states of the loss and the
-    parameters :class:`~.hooks.PolicyStepper` would undo a step to.
+    :class:`~.metrics.UpdateStats`, the seconds spent, the start states of the loss and the
+    parameters :class:`~.hooks.UpdateGuard` would undo a step to.
 
     Args:
         state: the run's :class:`~.hooks.RunState`.
         stats: the update's statistics.
         refit: the :class:`~.hooks.ModelRefit` hook (start states, start time).
-        stepper: the :class:`~.hooks.PolicyStepper`.
+        guard: the :class:`~.hooks.UpdateGuard` (its undo point).
 
     Examples:
         >>> state = RunState(random_episodes=1, episodes=2)
         >>> state.episodes_done = 1  # the random episode is in: the first update is due
-        >>> update = UpdateProgress(state=state, stats=UpdateStats(), refit=None, stepper=None)
+        >>> update = UpdateProgress(state=state, stats=UpdateStats(), refit=None, guard=None)
         >>> update.pending
         True
         >>> update.start(); update.finish(); update.pending
         False
     """
 
-    def __init__(self, *, state: RunState, stats: UpdateStats, refit: ModelRefit, stepper):
+    def __init__(
+        self, *, state: RunState, stats: UpdateStats, refit: ModelRefit, guard: UpdateGuard
+    ):
         self.state = state
         self.stats = stats
         self.refit = refit
-        self.stepper = stepper
+        self.guard = guard
         self.running = False  # between the GP fit and the end of the policy steps
         self.finished_after = -1  # episodes done when the latest update ended
         self.resumed: dict[str, Any] | None = None  # an update cut off in a checkpoint
@@ -290,8 +294,7 @@ class UpdateProgress(TrainerHookBase):
             "stats": dict(vars(self.stats)) if running else {},
             "elapsed_s": time.perf_counter() - self.refit.started if running else 0.0,
             "start": self.refit.start.to_dict() if running else {},
-            # PolicyStepper's undo point (same package, so its private state is ours to keep)
-            "last_kept": self.stepper._last_kept if running else None,
+            "last_kept": self.guard.last_kept if running else None,
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -347,9 +350,7 @@ class Run:
         self._eval_env = None  # the real env of the evaluation rollouts, reused
         self._video_env = None  # the same, rendering
         self._saved_at = time.monotonic()
-        stepper = PolicyStepper(
-            stats, on_step=self._on_policy_step, min_kept_fraction=config.min_kept_fraction
-        )
+        stepper = PolicyStepper(stats, on_step=self._on_policy_step)
         self.trainer = trainer = _RunTrainer(
             save=self._save_checkpoint,
             collector=exp.collector,
@@ -380,8 +381,8 @@ class Run:
         trainer.register_module(config.world_model, exp.model)
         EpisodeLog(state=state, task=exp.task, write=self._write_row).register(trainer)
         trainer.register_op("pre_steps_log", self._checkpoint_before_update)
-        self.lr_decay = LRDecay(
-            exp.optimizer, lr=config.lr, decay=config.lr_decay, steps=config.policy_steps
+        self.lr_schedule = make_lr_schedule(
+            exp.optimizer, decay=config.lr_decay, steps=config.policy_steps
         )
         self.safe_policy = LastSafePolicy(exp.policy)
         self.safe_policy.register(trainer)
@@ -392,15 +393,21 @@ class Run:
             model_env=exp.model_env,
             task=exp.task,
             fixed_samples=config.fixed_samples,
-            skip_patience=config.skip_patience,
             stats=stats,
             on_start=self._on_update_start,
-            fallback=self.safe_policy.restore,
         )
         self.refit.register(trainer)
-        self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, stepper=stepper)
+        self.guard = UpdateGuard(
+            stats,
+            [p for group in exp.optimizer.param_groups for p in group["params"]],
+            skip_patience=config.skip_patience,
+            min_kept_fraction=config.min_kept_fraction,
+            fallback=self.safe_policy.restore,
+        )
+        self.guard.register(trainer)  # after the refit's start states, before post_optim hooks
+        self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, guard=self.guard)
         self.update.register(trainer)
-        self.lr_decay.register(trainer)
+        self.lr_schedule.register(trainer)
         self.reward_width = None
         if config.reward_width_start is not None:
             self.reward_width = RewardWidthSchedule(
@@ -445,14 +452,18 @@ class Run:
     def _load(self, path) -> None:
         """Loads the checkpoint at ``path``; a run extended with more episodes loads its
         replay buffer at the saved size, then moves it into the larger one. A checkpoint of
-        an older safetraj (no ``update_progress``) was written after an episode's update."""
+        an older safetraj (no ``update_progress``) was written after an episode's update; one
+        without ``lr_scheduler`` (before the TorchRL scheduler hook) loads the rest, and the
+        optimizer's saved learning rate carries on."""
         buffer = self.exp.replay_buffer
         size = buffer.storage.max_size
         saved = self.run.checkpoint_metadata(path).get("replay_capacity", size)
         if saved != size:
             _replace_storage(buffer, saved)
-        legacy = "trainer_module.update_progress" not in Checkpoint.manifest(path)["components"]
-        self.trainer.load_from_file(path, strict="warn" if legacy else None)
+        components = Checkpoint.manifest(path)["components"]
+        legacy = "trainer_module.update_progress" not in components
+        older = legacy or "trainer_module.lr_scheduler" not in components
+        self.trainer.load_from_file(path, strict="warn" if older else None)
         if legacy:  # written by an older safetraj: after an episode and its update, if any
             state = self.exp.state
             self.update.finished_after = state.episodes_done if state.update else -1
@@ -485,7 +496,7 @@ class Run:
         env draws fresh paths from the restored model."""
         exp = self.exp
         vars(self.update.stats).update(resumed["stats"])
-        self.update.stepper._last_kept = resumed["last_kept"]
+        self.guard.last_kept = resumed["last_kept"]
         self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
         self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
         exp.model_env.base_env.resample()
@@ -528,7 +539,7 @@ class Run:
 
     def _on_update_start(self, fit_s: float) -> None:
         self.update.start()
-        self.lr_decay.reset()
+        restart_lr_schedule(self.lr_schedule)
         if self.reward_width is not None:
             self.reward_width.reset(self.exp.state.next_episode)
         if self.progress is not None:

@@ -5,7 +5,7 @@ file                     what it holds
 =======================  ================================================================
 ``config.yaml``          the resolved :class:`~torchrl_safetraj.trainers.config.TrainConfig`
 ``run.json``             the run's identity (W&B run id)
-``metrics.csv``          one row per real episode (:data:`~.hooks.METRIC_COLUMNS`)
+``metrics.csv``          one row per real episode (:data:`~.metrics.METRIC_COLUMNS`)
 ``checkpoint/``          the newest TorchRL ``Checkpoint``: policy, loss, GP, optimiser,
                          replay buffer, collector, counters and RNG states, with
                          ``files.json`` (size and SHA-256 of every file)
@@ -46,7 +46,7 @@ import yaml
 from torchrl.checkpoint import Checkpoint
 
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.hooks import METRIC_COLUMNS
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 
 _TEXT_COLUMNS = {"phase"}
 _INT_COLUMNS = {"episode", "env_steps", "total_env_steps", "num_data"}

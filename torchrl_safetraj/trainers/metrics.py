@@ -1,0 +1,113 @@
+"""What a run records: the columns of ``metrics.csv`` and the statistics of one policy update.
+
+One row per real episode (docs/train.md describes each column). Its update columns, from
+``expected_return`` on, describe the policy update that produced the policy the episode ran;
+:class:`UpdateStats` accumulates them over the update's policy steps. It is the one record
+the update's hooks share: :class:`~.hooks.PolicyStepper` writes each step's loss outputs into
+it, :class:`~.hooks.UpdateGuard` reads them to undo or end, :class:`~.hooks.PolicyEvaluation`
+summarises them into the row.
+"""
+
+from __future__ import annotations
+
+import math
+
+from tensordict import TensorDictBase
+
+#: columns of metrics.csv, in order (docs/train.md describes each).
+METRIC_COLUMNS = (
+    "episode",
+    "phase",
+    "return",
+    "task_return",
+    "violation",
+    "success",
+    "holds_at_end",
+    "final_distance",
+    "env_steps",
+    "total_env_steps",
+    "wall_time_s",
+    "expected_return",
+    "success_rate",
+    "violation_rate",
+    "eval_task_return",
+    "eval_final_distance",
+    "frac_rejected",
+    "resample_attempts",
+    "skipped_updates",
+    "safe_fallbacks",
+    "grad_norm",
+    "nonfinite_grads",
+    "model_fit_s",
+    "policy_opt_s",
+    "num_data",
+)
+#: the columns that describe the policy update before the episode (NaN after none).
+UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]
+
+
+class UpdateStats:
+    """Accumulates the PILCO loss outputs of one policy update (K steps).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> stats = UpdateStats()
+        >>> out = TensorDict(num_kept=torch.tensor(0.0), frac_rejected=torch.tensor(1.0),
+        ...                  expected_return=torch.tensor(0.0), resample_attempts=torch.tensor(10.0),
+        ...                  grad_norm=torch.tensor(0.0))
+        >>> stats.add(out)
+        >>> stats.consecutive_skipped, stats.last_kept_fraction, stats.summary()["skipped_updates"]
+        (1, 0.0, 1)
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.steps = 0
+        self.skipped = 0
+        self.consecutive_skipped = 0
+        self.safe_fallbacks = 0
+        self.expected_return = math.nan
+        self.frac_rejected = 0.0
+        self.resample_attempts = 0.0
+        self.grad_norm = 0.0
+        self.nonfinite_grads = 0
+        self.last_num_kept = 0.0  # of the latest step's (last, re-drawn) rollout
+        self.last_kept_fraction = 0.0
+
+    def add(self, out: TensorDictBase) -> None:
+        """Records one step's loss outputs (``num_kept``, ``frac_rejected``,
+        ``expected_return``, ``resample_attempts``, ``grad_norm``)."""
+        self.steps += 1
+        kept = float(out["num_kept"])
+        self.skipped += kept == 0
+        self.consecutive_skipped = self.consecutive_skipped + 1 if kept == 0 else 0
+        if kept > 0:
+            self.expected_return = float(out["expected_return"])
+        self.last_num_kept = kept
+        self.last_kept_fraction = 1.0 - float(out["frac_rejected"])
+        self.frac_rejected += float(out["frac_rejected"])
+        self.resample_attempts += float(out["resample_attempts"])
+        norm = float(out["grad_norm"])
+        if math.isfinite(norm):
+            self.grad_norm += norm
+        else:
+            self.nonfinite_grads += 1
+
+    def summary(self) -> dict[str, float]:
+        """The update columns this record fills (see :data:`UPDATE_COLUMNS`)."""
+        n = max(self.steps, 1)
+        return {
+            "expected_return": self.expected_return,
+            "frac_rejected": self.frac_rejected / n,
+            "resample_attempts": self.resample_attempts,
+            "skipped_updates": self.skipped,
+            "safe_fallbacks": self.safe_fallbacks,
+            "grad_norm": self.grad_norm / max(self.steps - self.nonfinite_grads, 1),
+            "nonfinite_grads": self.nonfinite_grads,
+        }
+
+
+__all__ = ["METRIC_COLUMNS", "UPDATE_COLUMNS", "UpdateStats"]
