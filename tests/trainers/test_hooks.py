@@ -62,30 +62,6 @@ def test_run_state_phases_and_round_trip():
     assert copy.wall_time() >= saved["wall_time"]  # the clock continues from the saved time
 
 
-def test_update_stats_summary():
-    stats = UpdateStats()
-    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
-    assert stats.consecutive_skipped == 1
-    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
-    assert stats.consecutive_skipped == 0
-    summary = stats.summary()
-    assert summary == {
-        "expected_return": 2.0,  # the last step that kept a trajectory
-        "frac_rejected": pytest.approx(1.25 / 3),
-        "resample_attempts": 11.0,
-        "skipped_updates": 1,
-        "safe_fallbacks": 0,
-        "grad_norm": pytest.approx(2.0),
-        "nonfinite_grads": 0,
-    }
-    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
-    assert stats.summary()["nonfinite_grads"] == 1
-    assert stats.summary()["grad_norm"] == pytest.approx(2.0)  # over the finite ones
-    stats.reset()
-    assert math.isnan(stats.summary()["expected_return"]) and stats.steps == 0
-
-
 @pytest.mark.parametrize("bad", [math.inf, math.nan])
 def test_stepper_drops_a_nonfinite_gradient_instead_of_poisoning_the_policy(bad):
     param = torch.nn.Parameter(torch.ones(3))

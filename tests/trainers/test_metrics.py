@@ -1,0 +1,59 @@
+"""The update's record: what each step's loss outputs add, and the row columns it fills."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UPDATE_COLUMNS, UpdateStats
+
+
+def _loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
+    return TensorDict(
+        expected_return=torch.tensor(expected),
+        num_kept=torch.tensor(kept),
+        frac_rejected=torch.tensor(rejected),
+        resample_attempts=torch.tensor(attempts),
+        grad_norm=torch.tensor(norm),
+    )
+
+
+def test_update_stats_summary():
+    stats = UpdateStats()
+    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    assert stats.consecutive_skipped == 1
+    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
+    assert stats.consecutive_skipped == 0
+    summary = stats.summary()
+    assert summary == {
+        "expected_return": 2.0,  # the last step that kept a trajectory
+        "frac_rejected": pytest.approx(1.25 / 3),
+        "resample_attempts": 11.0,
+        "skipped_updates": 1,
+        "safe_fallbacks": 0,
+        "grad_norm": pytest.approx(2.0),
+        "nonfinite_grads": 0,
+    }
+    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
+    assert stats.summary()["nonfinite_grads"] == 1
+    assert stats.summary()["grad_norm"] == pytest.approx(2.0)  # over the finite ones
+    stats.reset()
+    assert math.isnan(stats.summary()["expected_return"]) and stats.steps == 0
+    assert set(summary) <= set(UPDATE_COLUMNS)
+
+
+def test_last_step_fields_follow_the_latest_rollout():
+    stats = UpdateStats()
+    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
+    assert (stats.last_num_kept, stats.last_kept_fraction) == (3.0, 0.75)
+    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    assert (stats.last_num_kept, stats.last_kept_fraction) == (0.0, 0.0)
+
+
+def test_update_columns_are_the_tail_of_the_metric_columns():
+    assert UPDATE_COLUMNS[0] == "expected_return"
+    assert METRIC_COLUMNS[-len(UPDATE_COLUMNS) :] == UPDATE_COLUMNS
