@@ -4,6 +4,7 @@
 paper                                  here
 =====================================  ==========================================================
 Eq. 1  ``x_t = f(x_{t-1}, u_{t-1})``   inputs ``z = (x_{t-1}, u_{t-1})``, targets ``x_t - x_{t-1}``
+prior mean ``m`` (Sec. III: ``m = 0``)  ``mean="zero"``; ``mean="linear"``: ``m(z) = W z + c``
 Eq. 3  ARD RBF kernel                  ``ScaleKernel(RBFKernel(ard_num_dims=D+U))``, batch ``[D]``
 Eq. 4  log marginal likelihood         maximised by L-BFGS (exact or Titsias' collapsed bound)
 Eqs. 5-6  posterior mean / variance    :meth:`GPDynamics.predict`
@@ -12,7 +13,9 @@ Eq. 7  Matheron's rule                 :meth:`GPDynamics.sample_paths`
 =====================================  ==========================================================
 
 Inputs and targets are standardised inside the model; every reported quantity is in the units
-of the data.
+of the data. With ``mean="linear"`` the GP models the residuals ``x_t - x_{t-1} - m(z)`` of a
+ridge regression fitted before the hyper-parameters, and its targets are standardised by the
+residuals' scale.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from torchrl_safetraj.models._fitting import exact_objective, minimise, sparse_o
 from torchrl_safetraj.models.base import transition_pairs
 from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
+
+MEAN_FUNCTIONS = ("zero", "linear")
 
 
 class GPDynamics(nn.Module):
@@ -47,6 +52,18 @@ class GPDynamics(nn.Module):
             paper (Sec. III, ``m = 0``): far from the data a path predicts no change of state.
             ``True`` centres the targets on their data mean instead (a constant prior mean),
             which makes every imagined state drift at the data's average rate far from the data.
+            The linear mean has its own intercept, so this has no effect with ``mean="linear"``.
+        mean: prior mean function of the deltas. ``"zero"`` (default, the paper's). ``"linear"``:
+            ``m(z) = W z + c``, a ridge regression of the deltas on the inputs fitted before the
+            hyper-parameters; the GPs then model the residuals, and far from the data a path
+            extrapolates linearly. For systems whose deltas are nearly linear in ``(x, u)``
+            (the Panda's position-controlled joints), where a zero-mean GP on little data
+            explains the linear trend with short length-scales and its paths turn chaotic
+            (docs/panda_model.md). ``W`` and ``c`` are buffers (:attr:`mean_weight`,
+            :attr:`mean_bias`), used by :meth:`predict` and the paths alike.
+        mean_ridge: ridge penalty of the linear mean, as a fraction of the standardised inputs'
+            unit variance (``W`` minimises ``|Y - X W^T|^2 + mean_ridge N |W|^2`` on standardised
+            data); it keeps the fit well posed with fewer transitions than inputs.
         max_iter: L-BFGS iterations on at most ``fit_subset_size`` transitions: all of them
             when there are no more, else a random subset of that many (an evaluation ``(N /
             fit_subset_size)^3`` times cheaper) as the first stage of a fit from scratch.
@@ -72,6 +89,9 @@ class GPDynamics(nn.Module):
         >>> paths = gp.sample_paths(8)
         >>> paths(obs[:5], act[:5], torch.tensor([0, 1, 2, 3, 7])).shape
         torch.Size([5, 2])
+        >>> linear = GPDynamics(2, 1, mean="linear").fit(data)  # GPs on the linear fit's residuals
+        >>> linear.mean_weight.shape, linear.prior_mean(obs[:3], act[:3]).shape
+        (torch.Size([2, 3]), torch.Size([3, 2]))
     """
 
     def __init__(
@@ -83,6 +103,8 @@ class GPDynamics(nn.Module):
         noise_floor: float = 1e-4,
         min_lengthscale: float = 0.1,
         center_targets: bool = False,
+        mean: str = "zero",
+        mean_ridge: float = 1e-3,
         max_iter: int = 100,
         refine_iter: int = 10,
         fit_subset_size: int = 300,
@@ -98,8 +120,17 @@ class GPDynamics(nn.Module):
             raise ValueError(
                 f"num_inducing must be a positive integer or None, got {num_inducing}."
             )
+        if mean not in MEAN_FUNCTIONS:
+            raise ValueError(
+                f"mean must be one of {MEAN_FUNCTIONS}, got {mean!r}: 'zero' is the paper's prior "
+                "mean, 'linear' a ridge regression of the deltas on (observation, action)."
+            )
+        if not mean_ridge > 0:
+            raise ValueError(f"mean_ridge must be > 0, got {mean_ridge}.")
         self.obs_dim = obs_dim
         self.action_dim = action_dim
+        self.mean = mean
+        self.mean_ridge = mean_ridge
         self.num_inducing = num_inducing
         if fit_subset_size < 2 or refine_iter < 1 or fit_tolerance < 0:
             raise ValueError(
@@ -124,6 +155,8 @@ class GPDynamics(nn.Module):
             ("input_std", (in_dim,)),
             ("target_mean", (obs_dim,)),
             ("target_std", (obs_dim,)),
+            ("mean_weight", (obs_dim, in_dim)),
+            ("mean_bias", (obs_dim,)),
         ):
             self.register_buffer(name, torch.zeros(size))
         self.posterior: ExactPosterior | SparsePosterior | None = None
@@ -150,6 +183,18 @@ class GPDynamics(nn.Module):
         """Signal variances ``sigma_f^2`` in the units of the deltas, ``(D,)``."""
         return self.covar_module.outputscale.detach() * self.target_std**2
 
+    def prior_mean(self, observation: Tensor, action: Tensor) -> Tensor:
+        """The GP's prior mean of the delta, ``m(z) + target_mean`` (zero for the paper's GP).
+
+        Args:
+            observation: ``(*batch, D)``.
+            action: ``(*batch, U)``.
+
+        Returns:
+            ``(*batch, D)``, in the units of the deltas; differentiable in the inputs.
+        """
+        return self._prior_mean(self._inputs(observation, action))
+
     @property
     def noise(self) -> Tensor:
         """Noise variances in the units of the deltas, ``(D,)``."""
@@ -166,7 +211,8 @@ class GPDynamics(nn.Module):
         previous hyper-parameters (mapped to the new data's standardisation) and, beyond
         ``fit_subset_size`` transitions, runs the ``refine_iter`` iterations alone, so calling
         it once per episode is cheap; the default start is tried only if the warm start
-        diverges.
+        diverges. With ``mean="linear"`` the linear mean is fitted first, in closed form, and
+        the GPs on its residuals.
 
         Args:
             data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
@@ -182,9 +228,11 @@ class GPDynamics(nn.Module):
             RuntimeError: if the optimisation diverges; the model is left unchanged.
         """
         inputs, targets = self._training_pairs(data)
-        stats = _standardisation(inputs, targets, center_targets=self.center_targets)
+        linear = self._fit_mean(inputs, targets)
+        residuals = targets - _linear(inputs, *linear)
+        stats = _standardisation(inputs, residuals, center_targets=self.center_targets)
         x = (inputs - stats[0]) / stats[1]
-        y = ((targets - stats[2]) / stats[3]).T.contiguous()  # (D, N)
+        y = ((residuals - stats[2]) / stats[3]).T.contiguous()  # (D, N)
         for covar, likelihood, inducing, warm in self._starting_points(inputs, *stats):
             raw, inducing, loss = self._optimise(x, y, _raw(covar, likelihood), inducing, warm)
             if torch.isfinite(loss):
@@ -201,6 +249,7 @@ class GPDynamics(nn.Module):
             self.covar_module.raw_outputscale.copy_(raw[:, -2])
             self.likelihood.noise_covar.raw_noise.copy_(raw[:, -1:])
             self._set_data(inputs, targets, stats)
+            self.mean_weight, self.mean_bias = (t.detach().clone() for t in linear)
         self._build_posterior()
         return self
 
@@ -213,12 +262,14 @@ class GPDynamics(nn.Module):
 
         Returns:
             ``(mean, var)`` of ``x_t - x_{t-1}``, each ``(*batch, D)``, without observation noise;
-            differentiable in ``observation`` and ``action``.
+            differentiable in ``observation`` and ``action``. The prior mean (:meth:`prior_mean`)
+            is a point estimate: it adds nothing to ``var``.
         """
         z = self._inputs(observation, action)
         batch = z.shape[:-1]
-        mean, var = self.posterior.predict_latent(self.scaled_inputs(z.reshape(-1, z.shape[-1])))
-        mean = self.target_mean + self.target_std * mean.T
+        z = z.reshape(-1, z.shape[-1])
+        mean, var = self.posterior.predict_latent(self.scaled_inputs(z))
+        mean = self._prior_mean(z) + self.target_std * mean.T
         var = self.target_std**2 * var.T
         return mean.reshape(*batch, self.obs_dim), var.reshape(*batch, self.obs_dim)
 
@@ -272,8 +323,9 @@ class GPDynamics(nn.Module):
             lengthscale=self._normalised_lengthscale(),
             input_mean=self.input_mean,
             input_std=self.input_std,
-            target_mean=self.target_mean,
+            target_mean=self.target_mean + self.mean_bias,
             target_std=self.target_std,
+            mean_weight=self.mean_weight,
             num_paths=num_paths,
             num_features=num_features,
             shared_basis=shared_basis,
@@ -297,6 +349,25 @@ class GPDynamics(nn.Module):
         return a.unsqueeze(0) / self._normalised_lengthscale().unsqueeze(1)
 
     # -- internals -----------------------------------------------------------------
+    def _prior_mean(self, z: Tensor) -> Tensor:
+        return _linear(z, self.mean_weight, self.mean_bias) + self.target_mean
+
+    def _fit_mean(self, inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """``(W (D, E), c (D,))`` of the prior mean in data units: zeros for ``mean="zero"``."""
+        if self.mean == "zero":
+            return inputs.new_zeros(self.obs_dim, inputs.shape[-1]), inputs.new_zeros(self.obs_dim)
+        # ridge on standardised inputs and targets: the penalty means the same for every input;
+        # centred inputs decouple the (unpenalised) intercept
+        tiny = torch.finfo(inputs.dtype).eps ** 0.5
+        x_mean, x_std = inputs.mean(0), inputs.std(0).clamp_min(tiny)
+        y_mean, y_std = targets.mean(0), targets.std(0).clamp_min(tiny)
+        x, y = (inputs - x_mean) / x_std, (targets - y_mean) / y_std
+        gram = x.T @ x
+        gram.diagonal().add_(self.mean_ridge * x.shape[0])
+        coef = torch.linalg.solve(gram, x.T @ y)  # (E, D)
+        weight = (coef * y_std / x_std.unsqueeze(-1)).T
+        return weight, y_mean - weight @ x_mean
+
     def _normalised_lengthscale(self) -> Tensor:
         return self.covar_module.base_kernel.lengthscale.detach().squeeze(-2)  # (D, E)
 
@@ -431,7 +502,10 @@ class GPDynamics(nn.Module):
         with torch.no_grad():
             lengthscale = self._normalised_lengthscale().unsqueeze(1)  # (D, 1, E)
             x = ((self.train_inputs - self.input_mean) / self.input_std) / lengthscale
-            y = ((self.train_targets - self.target_mean) / self.target_std).T
+            residuals = self.train_targets - _linear(
+                self.train_inputs, self.mean_weight, self.mean_bias
+            )
+            y = ((residuals - self.target_mean) / self.target_std).T
             outputscale = self.covar_module.outputscale.detach()
             noise = self.likelihood.noise.detach().squeeze(-1)
             if self.num_inducing is None:
@@ -446,10 +520,15 @@ class GPDynamics(nn.Module):
             key = prefix + name
             if key in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[key], dtype=self.dtype))
+        for name in ("mean_weight", "mean_bias"):  # states saved before the mean option: zero
+            state_dict.setdefault(prefix + name, torch.zeros_like(getattr(self, name)))
 
     def extra_repr(self) -> str:
         kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"
-        return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, N={self.num_data}"
+        return (
+            f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, mean={self.mean}, "
+            f"N={self.num_data}"
+        )
 
 
 def _raw(covar: gpytorch.kernels.ScaleKernel, likelihood) -> Tensor:
@@ -462,6 +541,11 @@ def _raw(covar: gpytorch.kernels.ScaleKernel, likelihood) -> Tensor:
         ],
         dim=-1,
     )
+
+
+def _linear(z: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """``z W^T + c``: ``(*batch, E)``, ``(D, E)``, ``(D,)`` -> ``(*batch, D)``."""
+    return nn.functional.linear(z, weight, bias)
 
 
 def _inside(value: Tensor, constraint: gpytorch.constraints.GreaterThan) -> Tensor:

@@ -6,8 +6,14 @@ paper (Eq. 7)                                 here, per output ``d`` and path ``
 prior ``f(.)`` (random Fourier features)      ``sum_f w_pdf cos(omega_pdf . a_d(z) + b_pdf)``
 update ``k(., X)(K + s^2 I)^{-1}(y-f(X)-e)``  ``sum_s k(a_d(z), X_ds) v_pds`` (``X``: data or
                                               inducing points, see :mod:`.posterior`)
-``Delta_t = x_t - x_{t-1}``                   ``target_mean + target_std * (prior + update)``
+prior mean ``m(z) = W z + c``                  ``z @ mean_weight_t + target_mean`` (``c`` folded
+                                              into ``target_mean``; ``W = 0`` for a zero mean)
+``Delta_t = x_t - x_{t-1}``                   ``m(z) + target_std * (prior + update)``
 ============================================  ====================================================
+
+With a non-zero prior mean, Matheron's rule reads ``path(z) = m(z) + f(z) + k(z, X) v`` with
+``v = (K + s^2 I)^{-1} (y - m(X) - f(X) - e)``: the model's posterior is built on the residuals
+``y - m(X)``, so only the term ``m(z)`` is added here.
 
 ``a_d(z) = (z - input_mean) / (input_std * lengthscale_d)`` is the normalised input of output
 ``d``. Normalisation, amplitudes and output scaling are folded into the stored tensors when the
@@ -20,7 +26,8 @@ paths are drawn:
 * ``support_aug`` ``(D, E + 2, S)``: ``log2(e)`` times ``X_d^T`` over a row of
   ``(1 - |X_ds|^2) / 2`` and a row of ``-1/2``, so ``[a, 1, |a|^2 + 1] @ support_aug`` is the
   kernel's exponent ``-|a - X_ds|^2 / 2`` in base 2, for ``exp2``; ``support_t`` is ``X_d^T``;
-* ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D, F)``: ``v`` and ``w``.
+* ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D, F)``: ``v`` and ``w``;
+* ``mean_weight_t`` ``(E, D)``: ``W^T`` of the linear prior mean, in raw input units.
 
 A step is a gather of each path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2`` and two
 sums. With gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
@@ -106,7 +113,7 @@ def orthogonal_gaussian(
 
 
 class _PathEvaluation(torch.autograd.Function):
-    """``delta = target_mean + prior(z) + update(z)``, with its Jacobian formed in the forward.
+    """``delta = m(z) + prior(z) + update(z)``, with its Jacobian formed in the forward.
 
     Only ``z`` receives a gradient. When it needs one, the forward also forms the transposed
     Jacobian ``(d delta / d z)^T`` ``(B, E, D)`` from the tensors it already holds and keeps
@@ -125,9 +132,11 @@ class _PathEvaluation(torch.autograd.Function):
             z_rows, id_rows = z_aug[start : start + step], path_id[start : start + step]
             prior, minus_prior_jac = paths._prior(z_rows, id_rows, with_jacobian)
             update, update_jac = paths._update(z_rows, id_rows, with_jacobian)
-            deltas.append(prior.add_(update.t()).add_(paths.target_mean))
+            mean = torch.addmm(paths.target_mean, z[start : start + step], paths.mean_weight_t)
+            deltas.append(prior.add_(update.t()).add_(mean))
             if with_jacobian:
-                jacobians.append(update_jac.permute(1, 2, 0).sub_(minus_prior_jac))  # (B, E, D)
+                jac = update_jac.permute(1, 2, 0).sub_(minus_prior_jac)  # (B, E, D)
+                jacobians.append(jac.add_(paths.mean_weight_t))
         if with_jacobian:
             ctx.save_for_backward(_cat(jacobians))
         return _cat(deltas)
@@ -154,8 +163,10 @@ class GPSamplePaths(nn.Module):
         basis: raw-input frequencies over a row of phases, ``(P, E + 1, D * F)``, or
             ``(1, E + 1, D * F)`` if shared.
         prior_weights: ``target_std * amplitude * w``, ``(P, D, F)``.
-        target_mean: ``(D,)``.
+        target_mean: the constant of the prior mean, ``(D,)``.
         action_dim: ``U``.
+        mean_weight: ``W`` of a linear prior mean ``W z + target_mean``, ``(D, E)``; ``None``
+            (default) for a constant prior mean.
     """
 
     def __init__(
@@ -169,8 +180,11 @@ class GPSamplePaths(nn.Module):
         prior_weights: Tensor,
         target_mean: Tensor,
         action_dim: int,
+        mean_weight: Tensor | None = None,
     ):
         super().__init__()
+        if mean_weight is None:
+            mean_weight = target_mean.new_zeros(target_mean.shape[0], support.shape[-1])
         self.obs_dim = target_mean.shape[0]
         self.action_dim = action_dim
         self.num_paths = update_weights.shape[1]
@@ -188,8 +202,10 @@ class GPSamplePaths(nn.Module):
             ("basis", basis),
             ("prior_weights", prior_weights),
             ("target_mean", target_mean),
+            ("mean_weight_t", mean_weight.T),
         ):
             self.register_buffer(name, value.contiguous())
+        self._register_load_state_dict_pre_hook(_zero_mean_weight, with_module=True)
         dim, num_support = support.shape[-1], support.shape[-2]
         per_row = self.obs_dim * (self.num_features * (dim + 4) + 2 * num_support)
         self.rows_per_chunk = max(1, _EVAL_CHUNK // per_row)
@@ -285,6 +301,11 @@ class GPSamplePaths(nn.Module):
             )
 
 
+def _zero_mean_weight(module: GPSamplePaths, state_dict, prefix, *args) -> None:
+    """Draws saved before the linear prior mean had no ``mean_weight_t``: theirs is zero."""
+    state_dict.setdefault(prefix + "mean_weight_t", torch.zeros_like(module.mean_weight_t))
+
+
 def path_memory(
     *,
     num_paths: int,
@@ -302,7 +323,8 @@ def path_memory(
     support points, ``b`` bytes per number of ``dtype`` and ``b_s`` of ``solve_dtype``:
 
     * held: ``b (P D J (E + 2) + P D S)`` with a basis per path, ``b (2 D J (E + 1) + 2 P D J +
-      P D S)`` with a shared one, plus ``b D (S (2 E + 2) + 2 E + 3)`` for the support;
+      P D S)`` with a shared one, plus ``b D (S (2 E + 2) + 3 E + 3)`` for the support and the
+      prior mean;
     * peak of the draw: held ``+ 6 b_s D S P`` (the solve for the update weights)
       ``+ _DRAW_SCRATCH`` (96 MiB, the fixed scratch of the chunked draw).
 
@@ -333,7 +355,7 @@ def path_memory(
         numbers = 2 * d * j * (e + 1) + 2 * p * d * j
     else:
         numbers = p * d * j * (e + 2)
-    held = b * (numbers + p * d * s + d * s * (2 * e + 2) + d * (2 * e + 3))
+    held = b * (numbers + p * d * s + d * s * (2 * e + 2) + d * (3 * e + 3))
     return held, held + _SOLVE_COPIES * b_s * d * s * p + _DRAW_SCRATCH
 
 
@@ -345,6 +367,7 @@ def draw_paths(
     input_std: Tensor,
     target_mean: Tensor,
     target_std: Tensor,
+    mean_weight: Tensor | None = None,
     num_paths: int,
     num_features: int,
     shared_basis: bool,
@@ -372,6 +395,8 @@ def draw_paths(
         input_std: ``(E,)``.
         target_mean: ``(D,)``.
         target_std: ``(D,)``.
+        mean_weight: ``W`` of a linear prior mean ``W z + target_mean``, ``(D, E)``, in raw
+            input units; ``None`` for a constant one.
         num_paths: ``P``.
         num_features: random Fourier features per output and path (rounded up to an even
             number: ``J = ceil(num_features / 2)`` frequencies, each a cosine and a sine).
@@ -475,6 +500,7 @@ def draw_paths(
         prior_weights=prior_weights,
         target_mean=target_mean.to(dtype),
         action_dim=action_dim,
+        mean_weight=None if mean_weight is None else mean_weight.to(dtype),
     )
 
 
