@@ -25,6 +25,7 @@ import yaml
 from torchrl_safetraj.trainers import sweep
 from torchrl_safetraj.trainers.config import (
     DTYPES,
+    GP_MEANS,
     LOGGERS,
     SAFETY_MODES,
     TASK_DEFAULTS,
@@ -53,6 +54,7 @@ _CHOICES = {
     "logger": LOGGERS,
     "dtype": DTYPES,
     "world_model": WORLD_MODELS,
+    "gp_mean": GP_MEANS,
 }
 
 

@@ -22,6 +22,7 @@ WANDB_MODES = ("offline", "online", "disabled")
 LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
 WORLD_MODELS = ("gp", "ensemble")
+GP_MEANS = ("zero", "linear")
 
 #: Fields whose ``None`` takes the task's RBF-policy default (the task's attribute named here),
 #: the same that :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` uses.
@@ -37,12 +38,18 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 8,
         "num_paths": 30,
         "policy_steps": 250,
+        "gp_mean": "zero",
+        "gp_min_lengthscale": 0.1,
         "dtype": "float32",
     },
     "panda": {
         "episodes": 25,
         "num_paths": 20,
         "policy_steps": 100,
+        # the arm's deltas are nearly linear: a linear prior mean, and smooth residual GPs,
+        # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
+        "gp_mean": "linear",
+        "gp_min_lengthscale": 0.5,
         # 50-step panda gradients reach 1e31 (chaotic learned dynamics): finite only in float64,
         # where clip-norm can still use their direction
         "dtype": "float64",
@@ -83,6 +90,8 @@ class TrainConfig:
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
     gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit, warm-started.
+    gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
+    gp_min_lengthscale: float | None = None  #: GP only: length-scale floor (standardised units).
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
     policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.
@@ -152,6 +161,7 @@ class TrainConfig:
         _choice("logger", self.logger, LOGGERS)
         _choice("dtype", self.dtype, DTYPES)
         _choice("world_model", self.world_model, WORLD_MODELS)
+        _choice("gp_mean", self.gp_mean, GP_MEANS)
         for name, minimum in (
             ("seed", 0),
             ("episodes", 1),
@@ -178,7 +188,7 @@ class TrainConfig:
             _integer("reward_width_updates", self.reward_width_updates, 1)
         if self.path_pool is not None:
             _integer("path_pool", self.path_pool, self.num_paths)
-        for name in ("lr", "clip_norm", "policy_lengthscale"):
+        for name in ("lr", "clip_norm", "policy_lengthscale", "gp_min_lengthscale"):
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
@@ -261,6 +271,7 @@ def _integer(name: str, value: Any, minimum: int) -> None:
 
 __all__ = [
     "DTYPES",
+    "GP_MEANS",
     "LOGGERS",
     "SAFETY_MODES",
     "TASK_DEFAULTS",

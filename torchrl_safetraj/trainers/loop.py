@@ -182,6 +182,8 @@ def make_world_model(
         task.obs_dim,
         task.action_dim,
         num_inducing=config.num_inducing,
+        min_lengthscale=config.gp_min_lengthscale,
+        mean=config.gp_mean,
         max_iter=config.gp_max_iter,
     )
     return gp, GPWorldModel(gp, num_features=config.num_features, dtype=dtype)
