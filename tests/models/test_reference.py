@@ -28,6 +28,24 @@ def gap_gp():
     return GPDynamics(1, 1).fit(data)
 
 
+def _linear_drift(x):
+    """Nearly linear deltas with the fixed point x = 1.5: the prior mean carries the motion."""
+    return 0.3 - 0.2 * x + 0.02 * torch.sin(3.0 * x)
+
+
+@pytest.fixture(scope="module")
+def linear_mean_gp():
+    """``mean="linear"`` on ``_linear_drift`` observed away from x = 0 (as ``gap_gp``)."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.linspace(-1.0, -0.4, 8), torch.linspace(0.4, 2.5, 22)]).double()[:, None]
+    delta = _linear_drift(x) + 0.002 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+    data = TensorDict(
+        {"observation": x, "action": torch.zeros_like(x), ("next", "observation"): x + delta}, [30]
+    )
+    torch.manual_seed(0)
+    return GPDynamics(1, 1, mean="linear").fit(data)
+
+
 def _rollout(step, num_paths=NUM_PATHS, horizon=HORIZON):
     x = torch.zeros(num_paths, 1, dtype=torch.float64)
     u = torch.zeros_like(x)
@@ -46,18 +64,22 @@ def _var_and_se(x):
     return var, ((centred.pow(4).mean() - var**2) / x.numel()).sqrt()
 
 
-def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
-    torch.manual_seed(1)
-    path_states, path_deltas = _rollout(gap_gp.sample_paths(NUM_PATHS))
-    seq_states, seq_deltas = _rollout(SequentialConditioningSampler(gap_gp, NUM_PATHS))
-    marg_states, marg_deltas = _rollout(MarginalSampler(gap_gp))
-
+def _assert_same_moments(path_states, seq_states):
+    """Mean and variance of the states agree within 4 standard errors at steps 1, 5 and T."""
     for t in (1, 5, HORIZON):
         var_p, se_p = _var_and_se(path_states[:, t])
         var_s, se_s = _var_and_se(seq_states[:, t])
         assert (var_p - var_s).abs() < 4 * (se_p**2 + se_s**2).sqrt(), (t, var_p, var_s)
         mean_gap = (path_states[:, t].mean() - seq_states[:, t].mean()).abs()
-        assert mean_gap < 4 * ((var_p + var_s) / NUM_PATHS).sqrt()
+        assert mean_gap < 4 * ((var_p + var_s) / NUM_PATHS).sqrt(), (t, mean_gap)
+
+
+def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
+    torch.manual_seed(1)
+    path_states, path_deltas = _rollout(gap_gp.sample_paths(NUM_PATHS))
+    seq_states, seq_deltas = _rollout(SequentialConditioningSampler(gap_gp, NUM_PATHS))
+    marg_states, marg_deltas = _rollout(MarginalSampler(gap_gp))
+    _assert_same_moments(path_states, seq_states)
 
     # Consistent functions add nearly the same delta every step: the spread grows like t, not sqrt(t)
     var_s, _ = _var_and_se(seq_states[:, -1])
@@ -66,6 +88,20 @@ def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
     lag_corr = lambda d: torch.corrcoef(d[:, 1:3].T)[0, 1]  # noqa: E731
     assert lag_corr(path_deltas) > 0.9 and lag_corr(seq_deltas) > 0.9
     assert lag_corr(marg_deltas).abs() < 0.2
+
+
+def test_samplers_add_the_linear_prior_mean(linear_mean_gp):
+    torch.manual_seed(1)
+    path_states, _ = _rollout(linear_mean_gp.sample_paths(NUM_PATHS))
+    seq_states, _ = _rollout(SequentialConditioningSampler(linear_mean_gp, NUM_PATHS))
+    marg_states, _ = _rollout(MarginalSampler(linear_mean_gp))
+    _assert_same_moments(path_states, seq_states)
+    # the prior mean moves x from 0 to 1.39 in T steps; a sampler that drops it stays near 0
+    true_final = torch.zeros(1, dtype=torch.float64)
+    for _ in range(HORIZON):
+        true_final = true_final + _linear_drift(true_final)
+    assert (seq_states[:, -1].mean() - true_final).abs() < 0.02, true_final
+    assert (marg_states[:, -1].mean() - seq_states[:, -1].mean()).abs() < 0.01
 
 
 def test_sequential_sampler_is_consistent_and_matches_marginals(gap_gp):

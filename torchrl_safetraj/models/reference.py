@@ -13,7 +13,9 @@ but each call is one *time step*:
 Conditioning step, per output, with ``k_post`` the posterior kernel and ``L_t`` the Cholesky
 factor of ``k_post(Z_{<t}, Z_{<t})`` (``Z`` the path's past inputs):
 ``g = L_t^{-1} k_post(Z_{<t}, z_t)``, ``f_t = mu(z_t) + g^T e_{<t} + sqrt(k_post(z_t, z_t) - g^T g) e_t``.
-The whitened draws ``e`` are standard normal, so the factor grows one row per step.
+The whitened draws ``e`` are standard normal, so the factor grows one row per step. ``f`` is the
+standardised GP on the residuals of the prior mean; a step returns
+``gp.prior_mean(x, u) + target_std * f_t`` in the units of the deltas, as the paths do.
 """
 
 from __future__ import annotations
@@ -25,10 +27,6 @@ from torch import Tensor, nn
 from torchrl_safetraj.models._kernel import rbf
 from torchrl_safetraj.models.gp import GPDynamics
 from torchrl_safetraj.models.posterior import ExactPosterior
-
-
-def _unnormalise(gp: GPDynamics, latent: Tensor) -> Tensor:
-    return gp.target_mean + gp.target_std * latent.transpose(0, 1)
 
 
 class MarginalSampler(nn.Module):
@@ -61,6 +59,21 @@ class SequentialConditioningSampler(nn.Module):
         gp: a fitted exact :class:`GPDynamics` (``num_inducing=None``).
         num_paths: ``P``.
         generator: optional random generator.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> obs = torch.linspace(-1.0, 1.0, 20, dtype=torch.float64)[:, None]
+        >>> data = TensorDict({"observation": obs, "action": torch.zeros_like(obs),
+        ...                    ("next", "observation"): 0.9 * obs}, [20])
+        >>> gp = GPDynamics(1, 1, mean="linear").fit(data)  # deltas -0.1 x: the prior mean
+        >>> sampler = SequentialConditioningSampler(gp, 3)
+        >>> x, u = torch.ones(3, 1, dtype=torch.float64), torch.zeros(3, 1, dtype=torch.float64)
+        >>> delta = sampler(x, u, torch.tensor([2, 0, 1]))  # one step of each path
+        >>> delta.shape, bool((delta + 0.1).abs().max() < 1e-3)
+        (torch.Size([3, 1]), True)
+        >>> sampler.reset()  # the next call starts 3 new paths
     """
 
     def __init__(self, gp: GPDynamics, num_paths: int, *, generator: torch.Generator | None = None):
@@ -117,7 +130,8 @@ class SequentialConditioningSampler(nn.Module):
         draw = torch.randn(var.shape, generator=self.generator, dtype=var.dtype)
         self._chol = self._grow(row, std)
         self._draws = torch.cat([self._draws, draw.unsqueeze(-1)], dim=-1)
-        return _unnormalise(gp, mean + std * draw)[path_id]  # path order -> row order
+        residual = gp.target_std * (mean + std * draw).transpose(0, 1)
+        return gp.prior_mean(observation, action) + residual[path_id]  # path order -> row order
 
     def _grow(self, row: Tensor, std: Tensor) -> Tensor:
         """Appends ``[row, std]`` as the factor's new last row."""
