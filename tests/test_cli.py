@@ -4,6 +4,7 @@ a run, evaluate, plot, bad input."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -101,7 +102,7 @@ def test_evaluate_prints_return_success_and_the_rates(tiny_run, tmp_path):
     summary = lines[2]
     assert "mean return" in summary and "success rate" in summary
     assert "holds-at-end rate" in summary and "violation rate" in summary
-    assert summary.endswith("/2 episodes)")
+    assert "/2 episodes), mean final distance " in summary
     assert video.stat().st_size > 0
 
 
@@ -230,6 +231,35 @@ def test_bad_evaluate_and_plot_input(capsys, tmp_path, tiny_run):
     assert_one_line_error(
         capsys, ["plot", str(tiny_run.path), "--output", str(tmp_path / "p.jpg")], ".png file"
     )
+    assert_one_line_error(
+        capsys,
+        ["evaluate", str(tiny_run.path), "--perturb"],
+        "--perturb models the Panda robot (the paper's sim-to-real run); task 'cartpole' has",
+    )
+
+
+def test_evaluate_perturb_runs_a_panda_policy_on_other_robots_and_saves_the_report(tmp_path):
+    result = safetraj(
+        "train", "--task", "panda", "--episodes", "1", "--output-dir", str(tmp_path),
+        "--policy-steps", "1", "--num-paths", "2", "--horizon", "3", "--num-centers", "3",
+        "--gp-max-iter", "5", "--no-video", "--wandb", "disabled", "--no-progress",
+        "--threads", "1",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    run = tmp_path / "panda-rejection-seed0"
+    result = safetraj("evaluate", str(run), "--perturb", "--episodes", "2", "--seed", "7")
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stdout.strip().splitlines() if "argv[0]" not in line]
+    assert lines[0].startswith("perturbed robot: relative=0.2, max_damping=0.5,")  # PyBullet's
+    assert lines[0].endswith("seed 7")  # own "argv[0]=" lines (one per robot) are left out
+    episodes = [line for line in lines if line.startswith("episode ")]
+    assert len(episodes) == 2 and all("final distance" in line for line in episodes)
+    report = json.loads((run / "evaluation-perturbed.json").read_text())
+    assert report["seed"] == 7 and report["perturbation"]["sensor_noise"] == 0.01
+    assert report["summary"]["episodes"] == 2 and len(report["episodes"]) == 2
+    gains = [e["robot"]["position_gain"] for e in report["episodes"]]
+    assert gains[0] != gains[1] and all(0.024 <= g <= 0.036 for g in gains[0])
+    assert lines[-1] == f"report: {run / 'evaluation-perturbed.json'}"
 
 
 def test_config_file_and_option_precedence(tmp_path):

@@ -166,6 +166,15 @@ def _add_evaluate(commands) -> None:
     evaluate.add_argument(
         "--video", type=Path, metavar="FILE", help="write the first episode as a GIF or MP4"
     )
+    evaluate.add_argument(
+        "--perturb",
+        action="store_true",
+        help="run on a Panda that is not the training one (the paper's sim-to-real stand-in): "
+        "per episode and joint, position gain, velocity gain and motor force limit x "
+        "U(0.8, 1.2), joint damping U(0, 0.5) N m s/rad, 0.01 of joint-sensor noise, start "
+        "spread x2, the robot of episode i drawn from seed SEED + i; the settings, robots and "
+        "results are saved as RUN_DIR/evaluation-perturbed.json (panda only; no --video)",
+    )
 
 
 def _add_plot(commands) -> None:
@@ -322,12 +331,42 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
     from torchrl_safetraj.trainers.loop import load_policy
 
     task, actor = load_policy(config, run)
+    if args.perturb:
+        return _evaluate_perturbed(args, run, task, actor)
 
     def execute() -> int:
         results, _ = evaluate_policy(
             task, actor, episodes=args.episodes, seed=args.seed, video_path=args.video
         )
         _print_evaluation(run, results, args.video)
+        return 0
+
+    return execute
+
+
+def _evaluate_perturbed(args: argparse.Namespace, run: RunDir, task, actor) -> Callable[[], int]:
+    from torchrl_safetraj.trainers.evaluate import summarise
+    from torchrl_safetraj.trainers.perturb import PandaPerturbation, evaluate_perturbed
+
+    if args.video is not None:
+        raise ValueError("--perturb runs one robot per episode and records no --video.")
+    perturbation = PandaPerturbation()
+    perturbation.task(task)  # a task without a perturbation model fails here, before any run
+
+    def execute() -> int:
+        settings = ", ".join(f"{k}={v}" for k, v in perturbation.to_dict().items())
+        print(f"perturbed robot: {settings}, seed {args.seed}")
+        results, robots = evaluate_perturbed(
+            task, actor, perturbation=perturbation, episodes=args.episodes, seed=args.seed
+        )
+        _print_evaluation(run, results, None)
+        report = {
+            "perturbation": perturbation.to_dict(),
+            "seed": args.seed,
+            "summary": summarise(results),
+            "episodes": [{**r, "robot": b} for r, b in zip(results, robots, strict=True)],
+        }
+        print(f"report: {run.save_report('evaluation-perturbed', report)}")
         return 0
 
     return execute
@@ -340,14 +379,16 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
         print(
             f"episode {index}: return {result['return']:.3f}, steps {result['env_steps']}, "
             f"success {bool(result['success'])}, holds at end {bool(result['holds_at_end'])}, "
-            f"violation {bool(result['violation'])}"
+            f"violation {bool(result['violation'])}, final distance "
+            f"{result['final_distance']:.3f}"
         )
     summary = summarise(results)
     print(
         f"{run.path}: mean return {summary['mean_return']:.3f}, success rate "
         f"{summary['success_rate']:.0%}, holds-at-end rate {summary['holds_at_end_rate']:.0%}, "
         f"violation rate {summary['violation_rate']:.0%} "
-        f"({summary['violations']}/{summary['episodes']} episodes)"
+        f"({summary['violations']}/{summary['episodes']} episodes), mean final distance "
+        f"{summary['mean_final_distance']:.3f}"
     )
     if video is not None:
         print(f"video: {video}")

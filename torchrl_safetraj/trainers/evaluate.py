@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import imageio.v2 as imageio
 import numpy as np
@@ -35,8 +36,13 @@ ENV_IDS = {"cartpole": "SafeCartPole-v0", "panda": "SafePandaReach-v0"}
 EVAL_EPISODES = 20
 
 
-def make_real_env(task: Task, *, render: bool = False) -> EnvBase:
+def make_real_env(
+    task: Task, *, render: bool = False, env_kwargs: dict[str, Any] | None = None
+) -> EnvBase:
     """The task's real env, ended at the first violation; ``render`` adds ``"pixels"``.
+
+    ``env_kwargs`` go to the gymnasium env's constructor (e.g. a perturbed Panda's gains,
+    :class:`~torchrl_safetraj.trainers.perturb.PandaPerturbation`).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -47,7 +53,9 @@ def make_real_env(task: Task, *, render: bool = False) -> EnvBase:
     transforms = [SafetyRejection(task.violation, terminate=True)]
     if render:
         transforms.append(PixelRenderTransform())
-    base = GymEnv(ENV_IDS[task.name], render_mode="rgb_array" if render else None)
+    base = GymEnv(
+        ENV_IDS[task.name], render_mode="rgb_array" if render else None, **(env_kwargs or {})
+    )
     return TransformedEnv(base, Compose(*transforms))
 
 

@@ -240,6 +240,12 @@ class RunDir:
             writer.writerow({key: _format(row[key]) for key in METRIC_COLUMNS})
         _write_atomic(self.metrics_path, text.getvalue())
 
+    def save_report(self, name: str, report: dict[str, Any]) -> Path:
+        """Writes ``report`` (JSON values) as ``<name>.json`` in the folder, atomically."""
+        path = self.path / f"{name}.json"
+        _write_atomic(path, json.dumps(report, indent=1))
+        return path
+
     # -- checkpoints ------------------------------------------------------------------------
     def has_checkpoint(self) -> bool:
         return self.checkpoint_path.exists() or self.previous_checkpoint_path.exists()
