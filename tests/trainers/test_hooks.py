@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from tests.trainers.test_metrics import loss_out
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.world_model import GPWorldModel
 from torchrl_safetraj.tasks import get_task
@@ -27,16 +28,6 @@ from torchrl_safetraj.trainers.hooks import (
     restart_lr_schedule,
 )
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UpdateStats
-
-
-def _loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
-    return TensorDict(
-        expected_return=torch.tensor(expected),
-        num_kept=torch.tensor(kept),
-        frac_rejected=torch.tensor(rejected),
-        resample_attempts=torch.tensor(attempts),
-        grad_norm=torch.tensor(norm),
-    )
 
 
 def test_run_state_phases_and_round_trip():
@@ -299,11 +290,11 @@ def test_guard_ends_the_update_after_patience_skipped_steps_in_a_row():
     guard, stats = _guard()
     batch = TensorDict(batch_size=[4])
     assert guard.before_step(batch) is batch
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
-    stats.add(_loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))  # the run resets
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))  # the run resets
+    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     guard.before_step(batch)
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):  # two skipped steps in a row
         guard.before_step(batch)
 
@@ -330,11 +321,11 @@ def test_guard_falls_back_once_when_the_update_kept_nothing():
     calls = []
     guard, stats = _guard(lambda: calls.append(1) or True)
     for _ in range(2):
-        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     guard.before_step(TensorDict())  # fell back, goes on
     assert calls == [1] and stats.summary()["safe_fallbacks"] == 1
     for _ in range(2):
-        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):  # the restored policy is rejected too: once only
         guard.before_step(TensorDict())
     assert calls == [1]
@@ -346,9 +337,9 @@ def test_guard_does_not_fall_back_after_a_kept_step_or_without_a_safe_policy(res
     guard, stats = _guard(lambda: calls.append(1) or False)
     if restored:  # a kept step: the undo applies, not the fallback
         guard.fallback = lambda: calls.append(1) or True
-        stats.add(_loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))
+        stats.add(loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))
     for _ in range(2):
-        stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     with pytest.raises(StopIteration):
         guard.before_step(TensorDict())
     assert calls == ([] if restored else [1]) and stats.safe_fallbacks == 0

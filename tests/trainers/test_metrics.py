@@ -11,7 +11,8 @@ from tensordict import TensorDict
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UPDATE_COLUMNS, UpdateStats
 
 
-def _loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
+def loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
+    """The loss outputs of one policy step, as PolicyStepper records them."""
     return TensorDict(
         expected_return=torch.tensor(expected),
         num_kept=torch.tensor(kept),
@@ -23,10 +24,10 @@ def _loss_out(expected: float, kept: float, rejected: float, attempts: float, no
 
 def test_update_stats_summary():
     stats = UpdateStats()
-    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
+    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     assert stats.consecutive_skipped == 1
-    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
+    stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
     assert stats.consecutive_skipped == 0
     summary = stats.summary()
     assert summary == {
@@ -38,7 +39,7 @@ def test_update_stats_summary():
         "grad_norm": pytest.approx(2.0),
         "nonfinite_grads": 0,
     }
-    stats.add(_loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
+    stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
     assert stats.summary()["nonfinite_grads"] == 1
     assert stats.summary()["grad_norm"] == pytest.approx(2.0)  # over the finite ones
     stats.reset()
@@ -48,9 +49,9 @@ def test_update_stats_summary():
 
 def test_last_step_fields_follow_the_latest_rollout():
     stats = UpdateStats()
-    stats.add(_loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
+    stats.add(loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
     assert (stats.last_num_kept, stats.last_kept_fraction) == (3.0, 0.75)
-    stats.add(_loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     assert (stats.last_num_kept, stats.last_kept_fraction) == (0.0, 0.0)
 
 
