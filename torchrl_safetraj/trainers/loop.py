@@ -4,7 +4,7 @@
 paper (Sec. IV, V)                       here (TorchRL part)
 =======================================  ===========================================================
 real system, episode ends at violation   ``GymEnv`` + ``SafetyRejection(terminate=True)``
-J random episodes pre-train the model   :class:`~.hooks.WarmupPolicy` in the same ``Collector``
+J random episodes pre-train the model    :class:`~.hooks.WarmupPolicy` in the same ``Collector``
 data of all episodes                     ``TensorDictReplayBuffer(LazyTensorStorage)``
 GP dynamics (Eqs. 3-6), refit per ep.    :class:`~torchrl_safetraj.models.gp.GPDynamics`, warm-started
                                          (``--world-model ensemble``: :class:`~torchrl_safetraj.models.ensemble.EnsembleDynamics`)
