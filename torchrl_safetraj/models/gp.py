@@ -358,9 +358,7 @@ class GPDynamics(nn.Module):
             return inputs.new_zeros(self.obs_dim, inputs.shape[-1]), inputs.new_zeros(self.obs_dim)
         # ridge on standardised inputs and targets: the penalty means the same for every input;
         # centred inputs decouple the (unpenalised) intercept
-        tiny = torch.finfo(inputs.dtype).eps ** 0.5
-        x_mean, x_std = inputs.mean(0), inputs.std(0).clamp_min(tiny)
-        y_mean, y_std = targets.mean(0), targets.std(0).clamp_min(tiny)
+        x_mean, x_std, y_mean, y_std = _standardisation(inputs, targets, center_targets=True)
         x, y = (inputs - x_mean) / x_std, (targets - y_mean) / y_std
         gram = x.T @ x
         gram.diagonal().add_(self.mean_ridge * x.shape[0])
