@@ -267,11 +267,12 @@ def test_evaluating_many_rows_needs_bounded_scratch(exact_gp):
     obs = torch.randn(2000, 2, requires_grad=True)
     act = torch.randn(2000, 1)
     pid = torch.arange(2000)
-    paths(obs, act, pid).sum().backward()  # one-time costs (autograd, first touch) first: a
-    # full-suite process measured 97 MiB on the first evaluation, 1 process alone under 80
+    paths(obs, act, pid).sum().backward()  # one-time costs (autograd, first touch) first
     growth, _ = _peak_growth(lambda: paths(obs, act, pid).sum().backward())
     assert paths.rows_per_chunk < 2000  # the evaluation is chunked at this size
-    assert growth < _EVAL_SCRATCH + 16 * 2**20, growth / 2**20
+    # the resident set varies by process (the allocator's state): 75-88 MiB measured in
+    # different test processes; gathering every row's basis would need 64 + 66 = 130 MiB
+    assert growth < _EVAL_SCRATCH + 32 * 2**20, growth / 2**20
 
 
 @pytest.mark.parametrize("shared_basis", [False, True])
