@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 
 import torchrl_safetraj.envs  # noqa: F401  (registers SafePandaReach-v0)
 from torchrl_safetraj.envs.panda import PandaReachEnv
-from torchrl_safetraj.tasks.panda import READY_POSE, make_panda_task
+from torchrl_safetraj.tasks.panda import JOINT_UPPER, READY_POSE, make_panda_task
 
 READY = np.array(READY_POSE + (0.0,) * 7)
 # joint 2 and 4 straighten the arm upwards: the end-effector rises through the ceiling
@@ -190,3 +190,27 @@ def test_custom_task_moves_the_ceiling():
     _, _, terminated, _, info = low_ceiling.step(np.clip(UP_POSE - READY[:7], -0.15, 0.15))
     assert terminated and info["ee_position"][2] >= 0.5
     low_ceiling.close()
+
+
+def test_the_task_action_limits_keep_the_wrist_off_its_stop(env):
+    # the wrist (q_7) does not move the grasp target, so a reach policy may push it anywhere:
+    # pushed for 20 steps it sits on the URDF's hard stop, unless the action is clamped into
+    # task.action_limits, which keep the position target within Franka's documented limit
+    task = make_panda_task()
+    start = READY.copy()
+    start[6] = 2.5
+    push = np.zeros(7, np.float32)
+    push[6] = 0.15
+    final = {}
+    for name, clamp in (("raw", False), ("limited", True)):
+        obs, _ = env.reset(options={"state": start})
+        for _ in range(20):
+            action = push
+            if clamp:
+                low, high = task.action_limits(_to_torch(obs))
+                action = np.clip(push, low.numpy(), high.numpy()).astype(np.float32)
+            obs, *_ = env.step(action)
+        final[name] = obs[6]
+    assert final["raw"] == pytest.approx(env.joint_upper[6], abs=1e-3)  # on the stop
+    assert final["limited"] == pytest.approx(JOINT_UPPER[6], abs=0.01)  # short of it
+    assert final["limited"] < env.joint_upper[6] - 0.05

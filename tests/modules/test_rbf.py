@@ -130,6 +130,37 @@ def test_for_task_uses_features_bounds_and_the_operating_region():
     assert policy(torch.zeros(2, 4)).shape == (2, 1)
 
 
+def test_action_limits_clamp_the_action_and_pass_gradients_where_they_do_not_bind():
+    def limits(obs):  # bounds that depend on the state: [-1, 1 - x_0]
+        return -torch.ones_like(obs[..., :1]), 1.0 - obs[..., :1]
+
+    torch.manual_seed(0)
+    free = RBFPolicy(2, 1, num_centers=5, low=-1.0, high=1.0, init_weight_std=3.0).double()
+    limited = RBFPolicy(
+        2, 1, num_centers=5, low=-1.0, high=1.0, init_weight_std=3.0, action_limits=limits
+    ).double()
+    limited.load_state_dict(free.state_dict())  # the limits are a function, not state
+    obs = torch.randn(500, 2, dtype=torch.float64)
+    u, u_free = limited(obs), free(obs)
+    torch.testing.assert_close(u, torch.minimum(u_free, 1.0 - obs[:, :1]))
+    binding = u_free > 1.0 - obs[:, :1]
+    assert 0 < int(binding.sum()) < 500  # both cases occur
+    x = obs[~binding[:, 0]][:4].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(limited, (x,))
+
+
+def test_for_task_clamps_into_the_tasks_action_limits_only_where_it_has_them():
+    panda, cartpole = get_task("panda"), get_task("cartpole")
+    assert RBFPolicy.for_task(cartpole).action_limits is None
+    policy = RBFPolicy.for_task(panda, init_weight_std=30.0).double()
+    q = panda.init_mean[:7].double().clone()
+    q[6] = 2.8  # 0.097 rad short of the wrist's limit
+    obs = torch.cat([q, torch.zeros(7, dtype=torch.float64)])[None]
+    low, high = panda.action_limits(obs)
+    u = policy(obs)
+    assert bool((u >= low).all() and (u <= high).all()) and high[0, 6] < 0.1
+
+
 def test_for_task_draws_from_p_x0_by_default():
     """A task without ``operating_std`` uses ``init_std``: PILCO's centres from ``p(x0)``."""
     task = get_task("panda")

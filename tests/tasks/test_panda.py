@@ -13,6 +13,8 @@ from pybullet_utils.bullet_client import BulletClient
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.panda import (
     EE_LINK,
+    JOINT_LOWER,
+    JOINT_UPPER,
     READY_POSE,
     URDF_PATH,
     PandaTask,
@@ -177,6 +179,30 @@ def test_task_data_and_initial_distribution():
     assert math.isclose(custom.action_high[0].item(), 0.1, rel_tol=1e-6)
 
 
+def test_action_limits_keep_every_position_target_inside_the_joint_limits():
+    task = make_panda_task(action_bound=0.15)
+    lower = torch.tensor(JOINT_LOWER, dtype=torch.float64)
+    upper = torch.tensor(JOINT_UPPER, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    # joint positions from 0.3 rad below the lower limits to 0.3 rad above the upper ones
+    q = lower - 0.3 + (upper - lower + 0.6) * torch.rand(4000, 7, generator=g, dtype=torch.float64)
+    obs = torch.cat([q, torch.zeros_like(q)], -1)
+    low, high = task.action_limits(obs)
+    assert low.shape == high.shape == (4000, 7)
+    assert bool((low <= high).all()) and bool((low >= -0.15).all() and (high <= 0.15).all())
+    u = -0.15 + 0.3 * torch.rand(4000, 7, generator=g, dtype=torch.float64)
+    target = q + torch.clamp(u, low, high)
+    inside = (q >= lower) & (q <= upper)
+    assert bool(((target >= lower - 1e-12) & (target <= upper + 1e-12))[inside].all())
+    # beyond a limit only moves back remain, and at least as far as the limit allows
+    assert bool((high[q > upper] < 0).all()) and bool((low[q < lower] > 0).all())
+    # far from the limits the bounds are the static ones
+    mid = torch.tensor(READY_POSE + (0.0,) * 7, dtype=torch.float64)
+    low, high = task.action_limits(mid)
+    assert torch.equal(low, torch.full((7,), -0.15, dtype=torch.float64))
+    assert torch.equal(high, torch.full((7,), 0.15, dtype=torch.float64))
+
+
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match=r"shape \(\*batch, 14\).*got \(13,\)"):
         end_effector_position(torch.zeros(13))
@@ -184,6 +210,8 @@ def test_bad_inputs_raise_clear_errors():
         end_effector_position(torch.zeros(14, dtype=torch.long))
     with pytest.raises(ValueError, match="floating-point tensor.*ndarray"):
         end_effector_position(np.zeros(14))
+    with pytest.raises(ValueError, match=r"shape \(\*batch, 14\).*got \(2, 7\)"):
+        make_panda_task().action_limits(torch.zeros(2, 7))
     with pytest.raises(ValueError, match=r"target must have 3 entries.*\(2,\)"):
         make_panda_task(target=(1.0, 2.0))
     with pytest.raises(ValueError, match="action_bound must be a positive number"):

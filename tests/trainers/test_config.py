@@ -55,6 +55,12 @@ def test_paper_defaults():
     assert (cfg.lr, cfg.clip_norm, cfg.wandb) == (0.01, 1.0, "offline")
 
 
+def test_the_panda_draws_a_pool_per_update_and_zero_turns_it_off():
+    assert TrainConfig(task="panda").resolve().path_pool == 100
+    assert TrainConfig(task="cartpole").resolve().path_pool == 0
+    assert TrainConfig(task="panda", path_pool=0).resolve().path_pool == 0
+
+
 def test_names_and_paths():
     cfg = TrainConfig(task="panda", safety="penalty", seed=4, output_dir="out").resolve()
     assert cfg.experiment == "panda-penalty"
@@ -85,6 +91,11 @@ def test_names_and_paths():
         ({"reward_width_start": 0.0}, r"reward_width_start must be a positive number or none"),
         ({"min_kept_fraction": 1.0}, r"min_kept_fraction must be a number in \[0, 1\), got 1.0"),
         ({"reward_width_steps": 1.5}, r"reward_width_steps must be a number in \[0, 1\], got 1.5"),
+        (
+            {"path_pool": 10},
+            r"path_pool must be 0 \(no pool\) or an integer >= num_paths \(30\), got 10",
+        ),
+        ({"path_pool": True}, r"path_pool must be 0 \(no pool\) or an integer >= num_paths"),
     ],
 )
 def test_validation_names_field_and_value(overrides, message):

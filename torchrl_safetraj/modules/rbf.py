@@ -9,7 +9,8 @@ symbol (paper)         here
 :math:`\\omega_i`       ``weights / sqrt(N_c)``; :attr:`RBFPolicy.weights` ``(U, N_c)``
 :math:`k(x, c_i)`      ``exp(-1/2 (phi - c_i)^T Lambda^-1 (phi - c_i))`` (Eq. 3, unit
                        signal variance: the weights carry the scale)
-:math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation)
+:math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation),
+                       then clamped into ``action_limits(x)`` if given
 =====================  ========================================================
 
 One network per action dimension ``u`` (Sec. V): every parameter carries a leading
@@ -71,6 +72,9 @@ class RBFPolicy(nn.Module):
             scaling above) about that of the initial sum near the centres. ``0`` starts
             from the policy that outputs the middle of the action range.
         init_lengthscale: initial length-scale of every feature, ``> 0``.
+        action_limits: optional ``(*batch, D) -> (low, high)``, state-dependent bounds inside
+            ``[low, high]`` that the squashed action is clamped into (``task.action_limits``
+            of a task that has them; the clamp passes no gradient where it binds).
 
     Centres start at standard-normal draws in feature space; use :meth:`for_task` to spread
     them over a task's operating region.
@@ -97,6 +101,7 @@ class RBFPolicy(nn.Module):
         features: Callable[[Tensor], Tensor] | None = None,
         init_weight_std: float = _INIT_WEIGHT_STD,
         init_lengthscale: float = _INIT_LENGTHSCALE,
+        action_limits: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -126,6 +131,7 @@ class RBFPolicy(nn.Module):
         self.action_dim = action_dim
         self.num_centers = num_centers
         self.features = features
+        self.action_limits = action_limits
         feature_dim = obs_dim if features is None else features(torch.zeros(1, obs_dim)).shape[-1]
         self.feature_dim = feature_dim
         self.register_buffer("action_loc", (high_t + low_t) / 2)
@@ -160,8 +166,9 @@ class RBFPolicy(nn.Module):
         states reached a task return of 19 with none (docs/notes/2026-12-cartpole-study.md).
 
         Args:
-            task: the task (its ``features``, ``action_low`` / ``action_high``, ``init_mean``
-                and ``operating_std`` are used, and its ``policy_*`` defaults).
+            task: the task (its ``features``, ``action_low`` / ``action_high``, its
+                ``action_limits`` if it has an ``action_limits_fn``, ``init_mean`` and
+                ``operating_std`` are used, and its ``policy_*`` defaults).
 
         Keyword Args:
             num_centers: number of RBF centres per action dimension (default: the task's
@@ -198,6 +205,7 @@ class RBFPolicy(nn.Module):
             features=task.features,
             init_weight_std=init_weight_std,
             init_lengthscale=init_lengthscale,
+            action_limits=None if task.action_limits_fn is None else task.action_limits,
         )
         noise = torch.randn(task.action_dim, num_centers, task.obs_dim)
         with torch.no_grad():
@@ -220,7 +228,10 @@ class RBFPolicy(nn.Module):
         scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
         kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))
         z = (kernel * self.weights).sum(-1) * self.fan_in_scale
-        return self.action_loc + self.action_scale * saturate(z)
+        action = self.action_loc + self.action_scale * saturate(z)
+        if self.action_limits is None:
+            return action
+        return torch.clamp(action, *self.action_limits(observation))
 
 
 __all__ = ["RBFPolicy", "saturate"]

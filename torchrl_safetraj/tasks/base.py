@@ -65,6 +65,10 @@ class Task:
         policy_init_weight_std: its default std of the initial weights (``0``: zero action).
             These three are what :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` and
             ``safetraj train`` use unless told otherwise.
+        action_limits_fn: optional ``(*batch, D) -> (low, high)``, each ``(*batch, U)``:
+            state-dependent bounds inside ``[action_low, action_high]`` (the Panda's keep its
+            position targets inside the joint limits); ``None`` means the static bounds. The
+            policy of :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` clamps into them.
 
     Raises:
         ValueError: if ``operating_std`` is not of shape ``(D,)``, or ``success_steps`` is not
@@ -92,6 +96,7 @@ class Task:
     policy_centers: int = 50
     policy_lengthscale: float = 1.0
     policy_init_weight_std: float = 0.3
+    action_limits_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
@@ -134,6 +139,13 @@ class Task:
     def violation(self, obs: Tensor) -> Tensor:
         """Whether ``obs`` breaks the constraint, bool of shape ``(*batch, 1)``."""
         return self.violation_fn(obs)
+
+    def action_limits(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """The action bounds at ``obs`` ``(*batch, D)``: ``(low, high)``, each ``(*batch, U)``."""
+        if self.action_limits_fn is not None:
+            return self.action_limits_fn(obs)
+        shape = (*obs.shape[:-1], self.action_dim)
+        return self.action_low.to(obs).expand(shape), self.action_high.to(obs).expand(shape)
 
     def features(self, obs: Tensor) -> Tensor:
         """Policy input features, shape ``(*batch, feature_dim)``."""

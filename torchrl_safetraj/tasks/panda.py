@@ -5,7 +5,9 @@ symbol (paper)                 here
 =============================  ==============================================================
 state :math:`x_t`              ``[q_1..q_7, q̇_1..q̇_7]``, shape ``(*batch, 14)`` (rad, rad/s)
 action :math:`u_t`             joint residuals ``Δq ∈ [-0.15, 0.15]^7`` rad; the position
-                               controller is sent the targets ``q_t + Δq`` (``ACTION_BOUND``)
+                               controller is sent the targets ``q_t + Δq`` (``ACTION_BOUND``),
+                               which the policy keeps in the joint limits
+                               (:func:`panda_action_limits`)
 :math:`FK(x_t)`                :func:`end_effector_position`: the ``panda_grasptarget`` link
                                (10.5 cm past the hand flange, between the fingertips) in the
                                robot base frame ``panda_link0``, by ``pytorch-kinematics`` on
@@ -53,6 +55,10 @@ PENALTY_CENTER = 0.75
 PENALTY_SLOPE = 100.0
 ACTION_BOUND = 0.15
 READY_POSE = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
+#: Franka's documented joint position limits (rad); pybullet_data's URDF puts the hard stops
+#: 0.0698 rad beyond each of them.
+JOINT_LOWER = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)
+JOINT_UPPER = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)
 # URDF tags pytorch-kinematics' parser does not model; they only concern collision/contact
 # properties, not the kinematic tree, so their "Unknown tag" messages are dropped.
 _IGNORED_URDF_MESSAGES = ('Unknown tag "material"', 'Unknown tag "contact"')
@@ -146,6 +152,44 @@ def panda_violation(obs: Tensor, *, ceiling: float = CEILING) -> Tensor:
     return end_effector_position(obs)[..., 2:3] >= ceiling
 
 
+def panda_action_limits(
+    obs: Tensor,
+    *,
+    action_bound: float = ACTION_BOUND,
+    lower: Sequence[float] = JOINT_LOWER,
+    upper: Sequence[float] = JOINT_UPPER,
+) -> tuple[Tensor, Tensor]:
+    """Residual bounds that keep the position target ``q + u`` inside ``[lower, upper]``.
+
+    ``low = clip(lower - q, -b, b)`` and ``high = clip(upper - q, -b, b)``, so inside the limits
+    they contain 0, and beyond one they leave only moves back. Why: the joint the reward cannot
+    see (the wrist, ``q_7``, turns the grasp target about its own axis) drifts into its stop,
+    and a GP fitted on transitions pinned at a stop has chaotic paths everywhere (a 50-step
+    Jacobian product of 10^21 along a reach far from the stops, against 1 without those
+    transitions; docs/panda_model.md).
+
+    Args:
+        obs: Panda states ``[q, q̇]``, ``(*batch, 14)``.
+
+    Returns:
+        ``(low, high)``, each ``(*batch, 7)``, in ``[-action_bound, action_bound]``.
+
+    Examples:
+        >>> q = torch.tensor(JOINT_UPPER) - torch.tensor([0.2, 0.1, 0, 0, 0, 0, -0.1])
+        >>> low, high = panda_action_limits(torch.cat([q, torch.zeros(7)]))
+        >>> high  # 0.1 rad left to joint 2's limit, none to 3-6, joint 7 beyond it
+        tensor([ 0.1500,  0.1000,  0.0000,  0.0000,  0.0000,  0.0000, -0.1000])
+    """
+    _check_state(obs)
+    q = obs[..., :NUM_JOINTS]
+    lower_t = torch.as_tensor(lower, dtype=obs.dtype, device=obs.device)
+    upper_t = torch.as_tensor(upper, dtype=obs.dtype, device=obs.device)
+    return (
+        (lower_t - q).clamp(-action_bound, action_bound),
+        (upper_t - q).clamp(-action_bound, action_bound),
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class PandaTask(Task):
     """:class:`Task` with the Panda's forward kinematics and the scene geometry.
@@ -229,6 +273,7 @@ def make_panda_task(
         policy_centers=30,
         policy_lengthscale=1.0,
         policy_init_weight_std=0.3,
+        action_limits_fn=functools.partial(panda_action_limits, action_bound=float(action_bound)),
     )
 
 
@@ -238,12 +283,15 @@ __all__ = [
     "DT",
     "EE_LINK",
     "HORIZON",
+    "JOINT_LOWER",
+    "JOINT_UPPER",
     "READY_POSE",
     "TARGET",
     "URDF_PATH",
     "PandaTask",
     "end_effector_position",
     "make_panda_task",
+    "panda_action_limits",
     "panda_penalty",
     "panda_target_distance",
     "panda_violation",

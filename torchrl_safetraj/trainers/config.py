@@ -38,6 +38,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 8,
         "num_paths": 30,
         "policy_steps": 250,
+        "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
         "dtype": "float32",
@@ -46,6 +47,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 25,
         "num_paths": 20,
         "policy_steps": 100,
+        # drawing 100 functions once per update, not 20 per step, halves a policy step
+        # (0.82 s to 0.42 s at N = 841) and the arm learns as fast (docs/train.md)
+        "path_pool": 100,
         # the arm's deltas are nearly linear: a linear prior mean, and smooth residual GPs,
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
@@ -83,7 +87,7 @@ class TrainConfig:
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
-    path_pool: int | None = None  #: Q >= P functions drawn once per update; each step uses P.
+    path_pool: int | None = None  #: Q >= P functions drawn once per update, P per step; 0: no pool.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
     min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
@@ -186,8 +190,15 @@ class TrainConfig:
             )
         if self.reward_width_updates is not None:
             _integer("reward_width_updates", self.reward_width_updates, 1)
-        if self.path_pool is not None:
-            _integer("path_pool", self.path_pool, self.num_paths)
+        if self.path_pool != 0 and not (
+            isinstance(self.path_pool, int)
+            and not isinstance(self.path_pool, bool)
+            and self.path_pool >= self.num_paths
+        ):
+            raise ValueError(
+                f"path_pool must be 0 (no pool) or an integer >= num_paths "
+                f"({self.num_paths}), got {self.path_pool!r}."
+            )
         for name in ("lr", "clip_norm", "policy_lengthscale", "gp_min_lengthscale"):
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:

@@ -118,7 +118,7 @@ def build(config: TrainConfig) -> Experiment:
             world_model,
             task=task,
             num_paths=config.num_paths,
-            pool_size=config.path_pool,
+            pool_size=config.path_pool or None,
             # a pool is drawn once per update (ModelRefit), never per step
             resample_on_reset=not (config.fixed_samples or config.path_pool),
         ),
