@@ -130,3 +130,11 @@ def test_a_single_episode_is_drawn_with_integer_ticks(tmp_path, monkeypatch):
         low, high = ax.get_xlim()
         ticks = [tick for tick in ax.get_xticks() if low <= tick <= high]
         assert ticks == [-1.0]
+
+
+def test_a_run_without_violations_shows_counts_from_zero(tmp_path, monkeypatch):
+    figure = drawn_figure(
+        [make_run(tmp_path / "safe", [0.1, 0.2], [0, 0])], tmp_path / "s.png", monkeypatch
+    )
+    low, high = figure.axes[1].get_ylim()
+    assert low == 0 and high >= 1

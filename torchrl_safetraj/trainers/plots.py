@@ -107,6 +107,7 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
         title="(c) success and violation rate of each policy",
     )
     ax_vio.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_vio.set_ylim(0, max(1.0, ax_vio.get_ylim()[1]))  # counts: from 0, even with none
     for ax in (ax_ret, ax_vio, ax_rate):
         ax.set_xlim(min(shown) - 0.6, max(shown) + 0.6)  # whole episodes, even just one
         ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
