@@ -74,12 +74,19 @@ def _assert_same_moments(path_states, seq_states):
         assert mean_gap < 4 * ((var_p + var_s) / NUM_PATHS).sqrt(), (t, mean_gap)
 
 
-def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
+def _three_rollouts(gp):
+    """``(states, deltas)`` of the pathwise, the exact sequential and the marginal sampler,
+    after checking that the first two agree in their moments."""
     torch.manual_seed(1)
-    path_states, path_deltas = _rollout(gap_gp.sample_paths(NUM_PATHS))
-    seq_states, seq_deltas = _rollout(SequentialConditioningSampler(gap_gp, NUM_PATHS))
-    marg_states, marg_deltas = _rollout(MarginalSampler(gap_gp))
-    _assert_same_moments(path_states, seq_states)
+    path = _rollout(gp.sample_paths(NUM_PATHS))
+    seq = _rollout(SequentialConditioningSampler(gp, NUM_PATHS))
+    marg = _rollout(MarginalSampler(gp))
+    _assert_same_moments(path[0], seq[0])
+    return path, seq, marg
+
+
+def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
+    (_, path_deltas), (seq_states, seq_deltas), (marg_states, marg_deltas) = _three_rollouts(gap_gp)
 
     # Consistent functions add nearly the same delta every step: the spread grows like t, not sqrt(t)
     var_s, _ = _var_and_se(seq_states[:, -1])
@@ -91,11 +98,7 @@ def test_pathwise_trajectories_match_exact_sequential_conditioning(gap_gp):
 
 
 def test_samplers_add_the_linear_prior_mean(linear_mean_gp):
-    torch.manual_seed(1)
-    path_states, _ = _rollout(linear_mean_gp.sample_paths(NUM_PATHS))
-    seq_states, _ = _rollout(SequentialConditioningSampler(linear_mean_gp, NUM_PATHS))
-    marg_states, _ = _rollout(MarginalSampler(linear_mean_gp))
-    _assert_same_moments(path_states, seq_states)
+    _, (seq_states, _), (marg_states, _) = _three_rollouts(linear_mean_gp)
     # the prior mean moves x from 0 to 1.39 in T steps; a sampler that drops it stays near 0
     true_final = torch.zeros(1, dtype=torch.float64)
     for _ in range(HORIZON):

@@ -11,6 +11,14 @@ import torch
 from torchrl_safetraj.tasks import get_task
 
 
+def test_action_limits_default_to_the_static_bounds_in_the_states_batch(box_task):
+    obs = torch.zeros(3, 2, box_task.obs_dim, dtype=torch.float64)
+    low, high = box_task.action_limits(obs)
+    assert low.shape == high.shape == (3, 2, box_task.action_dim) and low.dtype == torch.float64
+    torch.testing.assert_close(low[1, 0], box_task.action_low.double())
+    torch.testing.assert_close(high[2, 1], box_task.action_high.double())
+
+
 def test_operating_std_defaults_to_init_std(box_task):
     assert box_task.operating_std is box_task.init_std
 
