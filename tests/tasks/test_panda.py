@@ -19,6 +19,7 @@ from torchrl_safetraj.tasks.panda import (
     URDF_PATH,
     PandaTask,
     _chain,
+    _link_terms,
     end_effector_position,
     make_panda_task,
 )
@@ -68,10 +69,22 @@ def test_fk_batching_dtype_and_cache(bullet):
     assert ee64.shape == ee32.shape == (2, 3, 3) and ee32.dtype == torch.float32
     torch.testing.assert_close(ee32.double(), ee64, atol=1e-5, rtol=0)
     torch.testing.assert_close(end_effector_position(states[1, 2]), ee64[1, 2])
-    misses = _chain.cache_info().misses
+    misses = _link_terms.cache_info().misses
     end_effector_position(states.float())
     end_effector_position(states)
-    assert _chain.cache_info().misses == misses  # one chain per (dtype, device), reused
+    assert _link_terms.cache_info().misses == misses  # one set per (dtype, device), reused
+
+
+def test_fk_matches_pytorch_kinematics_and_has_exact_derivatives(bullet):
+    """The product of the folded link transforms against pytorch-kinematics' own evaluation of
+    the chain, far outside the joint limits too; gradcheck and gradgradcheck (plain autograd)."""
+    q = torch.from_numpy(np.random.default_rng(3).uniform(-6.0, 6.0, size=(200, 7)))
+    reference = _chain().forward_kinematics(q).get_matrix()[:, :3, 3]
+    states = torch.cat([q, torch.zeros_like(q)], dim=-1)
+    torch.testing.assert_close(end_effector_position(states), reference, atol=1e-12, rtol=0)
+    x = states[:4].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(end_effector_position, (x,))
+    assert torch.autograd.gradgradcheck(end_effector_position, (x,))
 
 
 def test_reward_penalty_violation_against_pybullet(bullet):

@@ -10,8 +10,9 @@ action :math:`u_t`             joint residuals ``Δq ∈ [-0.15, 0.15]^7`` rad; 
                                (:func:`panda_action_limits`)
 :math:`FK(x_t)`                :func:`end_effector_position`: the ``panda_grasptarget`` link
                                (10.5 cm past the hand flange, between the fingertips) in the
-                               robot base frame ``panda_link0``, by ``pytorch-kinematics`` on
-                               pybullet_data's ``franka_panda/panda.urdf``
+                               robot base frame ``panda_link0``; the chain is read by
+                               ``pytorch-kinematics`` from pybullet_data's
+                               ``franka_panda/panda.urdf``
 :math:`r(x_t)`                 ``exp(-½‖FK(x_t) − p‖²)``, ``p = [-0.4, 0, 0.3]`` (Σ = I)
 :math:`c(x_t)`                 :func:`panda_penalty`: ``−sigmoid(100 (FK(x_t)_z − 0.75))``
 rejection / violation          :func:`panda_violation`: ``FK(x_t)_z >= 0.85``
@@ -79,8 +80,8 @@ def _check_state(obs: Tensor) -> None:
 
 
 @functools.cache
-def _chain(dtype: torch.dtype, device: torch.device) -> pk.SerialChain:
-    """The serial chain ``panda_link0 -> panda_grasptarget``, built once per dtype and device."""
+def _chain() -> pk.SerialChain:
+    """The serial chain ``panda_link0 -> panda_grasptarget`` (float64, CPU), parsed once."""
     with open(URDF_PATH, "rb") as f:
         urdf = f.read()
     unexpected = []
@@ -93,16 +94,59 @@ def _chain(dtype: torch.dtype, device: torch.device) -> pk.SerialChain:
     for message in unexpected:
         if not message.startswith(_IGNORED_URDF_MESSAGES):
             default_on_error(message)
-    return chain.to(dtype=dtype, device=device)
+    return chain.to(dtype=torch.float64)
+
+
+@functools.cache
+def _link_terms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """The chain as ``FK(q) = M_1(q_1) ... M_7(q_7) p_ee``, linear in ``(1, sin q_j, cos q_j)``.
+
+    Joint ``j`` turns its frame about its axis ``a_j`` by ``R_j = I + sin(q_j) K_j + (1 -
+    cos(q_j)) K_j^2`` (Rodrigues, ``K_j`` the cross-product matrix of ``a_j``), after the fixed
+    transform ``A_{j-1}`` from the previous joint's frame (all fixed links in between folded in).
+    So ``M_j = A_{j-1} R_j = (A + A K^2) + sin(q_j) A K - cos(q_j) A K^2``. The ``A_j`` are read
+    from pytorch-kinematics' chain at ``q = 0``, where every ``R_j`` is the identity.
+
+    Returns:
+        ``terms`` ``(7, 3, 4, 4)``: the coefficients of ``(1, sin q_j, -cos q_j)`` in ``M_j``, and
+        ``point`` ``(4, 4)``: zero but for its last column, the end-effector in the last joint's
+        frame (homogeneous), so that ``M_7 @ point`` holds ``M_7 p_ee`` there.
+    """
+    chain = _chain()
+    zero = chain.forward_kinematics(torch.zeros(1, NUM_JOINTS, dtype=torch.float64), end_only=False)
+    joints = [
+        chain.find_frame(name)
+        for name in chain.get_frame_names(exclude_fixed=False)
+        if chain.find_frame(name).joint.joint_type != "fixed"
+    ]
+    if len(joints) != NUM_JOINTS or any(f.joint.joint_type != "revolute" for f in joints):
+        raise RuntimeError(f"{URDF_PATH}: expected {NUM_JOINTS} revolute joints up to {EE_LINK}.")
+    world = [torch.eye(4, dtype=torch.float64)]  # base frame, then each joint's frame at q = 0
+    world += [zero[f.name].get_matrix()[0] for f in joints]
+    terms = []
+    for j, frame in enumerate(joints):
+        a = torch.linalg.solve(world[j], world[j + 1])  # A_{j-1}: previous joint's frame -> this one
+        x, y, z = (frame.joint.axis / frame.joint.axis.norm()).tolist()
+        k = torch.zeros(4, 4, dtype=torch.float64)
+        k[:3, :3] = torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=torch.float64)
+        a_k, a_k2 = a @ k, a @ k @ k
+        terms.append(torch.stack([a + a_k2, a_k, a_k2]))
+    point = torch.zeros(4, 4, dtype=torch.float64)
+    point[:, 3] = torch.linalg.solve(world[-1], zero[EE_LINK].get_matrix()[0])[:, 3]
+    return (
+        torch.stack(terms).to(dtype=dtype, device=device),
+        point.to(dtype=dtype, device=device),
+    )
 
 
 def end_effector_position(obs: Tensor) -> Tensor:
     """Forward kinematics: the ``panda_grasptarget`` position in the robot base frame.
 
-    The chain is read from the same URDF file PyBullet loads and cached per (dtype, device).
-    Differentiable in the joint positions, to first order: pytorch-kinematics backpropagates
-    through an analytical Jacobian (about 2x faster than autograd here), so a second
-    derivative (``create_graph=True``) raises rather than being computed.
+    The chain is read by pytorch-kinematics from the same URDF file PyBullet loads, then
+    evaluated as a product of seven transforms that are linear in ``sin q_j`` and ``cos q_j``
+    (:func:`_link_terms`, cached per dtype and device), multiplied pairwise in three batched
+    products: fewer, larger tensor operations than the generic chain evaluation, which matters
+    in the rollout loop (benchmarks/fk.py). Plain autograd, so derivatives of any order exist.
 
     Args:
         obs: Panda states ``[q, q̇]``, shape ``(*batch, 14)``; only ``q`` is used.
@@ -119,9 +163,14 @@ def end_effector_position(obs: Tensor) -> Tensor:
         tensor([0.3069, 0.0000, 0.4853], dtype=torch.float64)
     """
     _check_state(obs)
-    q = obs[..., :NUM_JOINTS].reshape(-1, NUM_JOINTS)
-    matrix = _chain(obs.dtype, obs.device).forward_kinematics(q).get_matrix()
-    return matrix[:, :3, 3].reshape(*obs.shape[:-1], 3)
+    terms, point = _link_terms(obs.dtype, obs.device)
+    q = obs[..., :NUM_JOINTS]
+    basis = torch.stack([torch.ones_like(q), torch.sin(q), -torch.cos(q)], dim=-1)
+    links = torch.einsum("...jk,jkmn->...jmn", basis, terms)  # M_1..M_7, (*batch, 7, 4, 4)
+    product = torch.cat([links, point.expand(*q.shape[:-1], 1, 4, 4)], dim=-3)
+    while product.shape[-3] > 1:  # 8 -> 4 -> 2 -> 1 factors: three batched products
+        product = product[..., 0::2, :, :] @ product[..., 1::2, :, :]
+    return product[..., 0, :3, 3]
 
 
 def panda_target_distance(obs: Tensor, *, target: Tensor) -> Tensor:

@@ -46,7 +46,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "panda": {
         "episodes": 25,
         "num_paths": 20,
-        "policy_steps": 100,
+        # the reach is found in the first updates and then only refined: 60 steps keep a run
+        # of 25 episodes under 30 minutes (docs/train.md)
+        "policy_steps": 60,
         # drawing 100 functions once per update, not 20 per step, halves a policy step
         # (0.82 s to 0.42 s at N = 841) and the arm learns as fast (docs/train.md)
         "path_pool": 100,
@@ -54,9 +56,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
-        # 50-step panda gradients reach 1e31 (chaotic learned dynamics): finite only in float64,
-        # where clip-norm can still use their direction
-        "dtype": "float64",
+        # with the linear mean and the joint limits the 50-step gradients stay near 1, so
+        # float32 paths suffice; a policy step takes 0.46 s instead of 0.78 s at N = 950
+        "dtype": "float32",
     },
 }
 
