@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable
+from functools import partial
 
 import torch
 
@@ -47,6 +48,21 @@ def best_mean(fn: Callable[[], object], calls: int) -> float:
     return best
 
 
+def time_pair(chain, states: torch.Tensor, *, backward: bool, calls: int) -> tuple[float, float]:
+    """``(pytorch-kinematics, ours)`` seconds per call, with or without the backward pass."""
+
+    def run(fk: Callable[[torch.Tensor], torch.Tensor]) -> float:
+        def call() -> None:
+            out = fk(states)
+            if backward:
+                out.sum().backward()
+
+        with torch.set_grad_enabled(backward):
+            return best_mean(call, calls)
+
+    return run(partial(pk_position, chain)), run(end_effector_position)
+
+
 def main() -> None:
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s)")
@@ -57,18 +73,10 @@ def main() -> None:
             states = (2.0 * torch.randn(batch, 2 * NUM_JOINTS, dtype=dtype)).requires_grad_(True)
             calls = 20 if batch >= 1000 else 200
             for name, backward in (("fwd", False), ("fwd+bwd", True)):
-                times = []
-                for fk in (lambda: pk_position(chain, states), lambda: end_effector_position(states)):
-                    if backward:
-                        fn = lambda fk=fk: fk().sum().backward()  # noqa: E731
-                    else:
-                        fn = fk
-                    with torch.set_grad_enabled(backward):
-                        times.append(best_mean(fn, calls))
-                ratio = times[0] / times[1]
+                theirs, ours = time_pair(chain, states, backward=backward, calls=calls)
                 print(
                     f"{str(dtype).removeprefix('torch.'):8} {batch:5d} {name:8} "
-                    f"{1e3 * times[0]:15.3f} {1e3 * times[1]:9.3f} {ratio:7.2f}"
+                    f"{1e3 * theirs:15.3f} {1e3 * ours:9.3f} {theirs / ours:7.2f}"
                 )
 
 

@@ -125,7 +125,9 @@ def _link_terms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tenso
     world += [zero[f.name].get_matrix()[0] for f in joints]
     terms = []
     for j, frame in enumerate(joints):
-        a = torch.linalg.solve(world[j], world[j + 1])  # A_{j-1}: previous joint's frame -> this one
+        a = torch.linalg.solve(
+            world[j], world[j + 1]
+        )  # A_{j-1}: previous joint's frame -> this one
         x, y, z = (frame.joint.axis / frame.joint.axis.norm()).tolist()
         k = torch.zeros(4, 4, dtype=torch.float64)
         k[:3, :3] = torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=torch.float64)
