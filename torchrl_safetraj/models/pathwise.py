@@ -484,7 +484,8 @@ def draw_paths(
             normalised = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)
             normalised, rho = normalised.to(dtype), rho.to(dtype).unsqueeze(-1)
             for part in _slices(size[0], inner):
-                # the support along the last axis: 1.6x faster here than (p, D, S, J) features
+                # (p, D, J, S) features and a row-vector product: 4.5 s against 5.5 s for the
+                # (p, D, S, J) layout at P = 1000, F = 4096, 2 threads (docs/benchmarks.md)
                 features = torch.matmul(normalised[part].transpose(-1, -2), support_t).cos_()
                 at = torch.matmul(rho[part].transpose(-1, -2), features).squeeze(-2)  # (p, D, S)
                 prior_at_support[sl][part] = amplitude[:, None] * at
