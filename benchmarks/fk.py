@@ -9,8 +9,8 @@ is pytorch-kinematics' analytical Jacobian), ours the folded product of
 Sizes: batches of B in {1, 20, 100, 1000} joint configurations (20 is the Panda's default
 number of paths, so one imagined step's call; 1 is one real step's), float64 and float32.
 "fwd" is one call; "fwd+bwd" is a call plus the backward of the sum of the positions to the
-joint angles. Times are the best of 5 means over 200 calls (20 for B = 1000) after 5 warm-up
-calls; the ratio is ``pytorch-kinematics time / ours``.
+joint angles. Times are the best of 5 means over 200 calls (20 for B = 1000) after a warm-up
+call (``_timed`` of benchmarks/pathwise.py); the ratio is ``pytorch-kinematics time / ours``.
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/fk.py`` (about half a minute).
 """
@@ -18,34 +18,21 @@ Run: ``OMP_NUM_THREADS=1 python benchmarks/fk.py`` (about half a minute).
 from __future__ import annotations
 
 import copy
-import time
 from collections.abc import Callable
 from functools import partial
 
 import torch
+from pathwise import _timed
 
 from torchrl_safetraj.tasks.panda import NUM_JOINTS, _chain, end_effector_position
 
 BATCHES = (1, 20, 100, 1000)
 DTYPES = (torch.float64, torch.float32)
 ROUNDS = 5
-WARMUP = 5
 
 
 def pk_position(chain, states: torch.Tensor) -> torch.Tensor:
     return chain.forward_kinematics(states[:, :NUM_JOINTS]).get_matrix()[:, :3, 3]
-
-
-def best_mean(fn: Callable[[], object], calls: int) -> float:
-    for _ in range(WARMUP):
-        fn()
-    best = float("inf")
-    for _ in range(ROUNDS):
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - start) / calls)
-    return best
 
 
 def time_pair(chain, states: torch.Tensor, *, backward: bool, calls: int) -> tuple[float, float]:
@@ -58,7 +45,7 @@ def time_pair(chain, states: torch.Tensor, *, backward: bool, calls: int) -> tup
                 out.sum().backward()
 
         with torch.set_grad_enabled(backward):
-            return best_mean(call, calls)
+            return _timed(call, repeats=calls, rounds=ROUNDS)
 
     return run(partial(pk_position, chain)), run(end_effector_position)
 

@@ -114,11 +114,8 @@ def _link_terms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tenso
     """
     chain = _chain()
     zero = chain.forward_kinematics(torch.zeros(1, NUM_JOINTS, dtype=torch.float64), end_only=False)
-    joints = [
-        chain.find_frame(name)
-        for name in chain.get_frame_names(exclude_fixed=False)
-        if chain.find_frame(name).joint.joint_type != "fixed"
-    ]
+    frames = map(chain.find_frame, chain.get_frame_names(exclude_fixed=False))
+    joints = [frame for frame in frames if frame.joint.joint_type != "fixed"]
     if len(joints) != NUM_JOINTS or any(f.joint.joint_type != "revolute" for f in joints):
         raise RuntimeError(f"{URDF_PATH}: expected {NUM_JOINTS} revolute joints up to {EE_LINK}.")
     world = [torch.eye(4, dtype=torch.float64)]  # base frame, then each joint's frame at q = 0

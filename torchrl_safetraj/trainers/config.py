@@ -41,7 +41,6 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
-        "dtype": "float32",
     },
     "panda": {
         "episodes": 25,
@@ -56,9 +55,6 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
-        # with the linear mean and the joint limits the 50-step gradients stay near 1, so
-        # float32 paths suffice; a policy step takes 0.46 s instead of 0.78 s at N = 950
-        "dtype": "float32",
     },
 }
 
@@ -93,7 +89,9 @@ class TrainConfig:
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: end an update after this many steps in a row with all rejected.
     min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
-    dtype: str | None = None  #: dtype of the paths, the model env and the policy.
+    # float32 for the Panda too: with the linear mean and the joint limits its 50-step gradients
+    # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)
+    dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
     gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit, warm-started.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
