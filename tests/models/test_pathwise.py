@@ -219,6 +219,41 @@ def _peak_growth(fn) -> int:
     return _status_bytes("VmHWM") - before, out
 
 
+_FRESH_PROCESS = """
+import sys, torch
+sys.path[:0] = [{here!r}]
+from conftest import toy_transitions
+from test_pathwise import _peak_growth
+from torchrl_safetraj.models import GPDynamics
+torch.manual_seed(0)
+exact_gp = GPDynamics(2, 1).fit(toy_transitions(60))
+{setup}
+print(_peak_growth(lambda: {measured})[0])
+"""
+
+
+def _peak_growth_in_fresh_process(setup: str, measured: str) -> int:
+    """:func:`_peak_growth` of the expression ``measured`` in a new process, after ``setup``,
+    with the GP of the ``exact_gp`` fixture as ``exact_gp``.
+
+    Fresh, and with malloc's mmap threshold fixed (every block of 128 KiB or more mapped on its
+    own and unmapped when freed), the resident set counts the live tensors, not what earlier
+    tests left in the allocator: a draw's growth was 1.36x what its paths hold in every process
+    measured, where in the test process it ranged over 0.85-1.15x the formula's bound.
+    """
+    import os
+    import subprocess
+    import sys
+
+    code = _FRESH_PROCESS.format(
+        here=os.path.dirname(os.path.abspath(__file__)), setup=setup, measured=measured
+    )
+    env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": str(128 << 10)}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return int(out.stdout.split()[-1])
+
+
 @pytest.mark.parametrize("shared_basis", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_path_memory_counts_the_stored_tensors_exactly(exact_gp, shared_basis, dtype):
@@ -240,12 +275,12 @@ def test_path_memory_counts_the_stored_tensors_exactly(exact_gp, shared_basis, d
 
 def test_draw_peak_memory_stays_within_the_formula(exact_gp):
     """A 2000-path draw of 2048 features (82 MB of float32 basis): the resident set grows by at
-    least what the paths hold and at most the formula's peak plus 10 % for the allocator (the
-    resident set also counts freed chunks malloc keeps; a fresh CI process measured 1.04x the
-    formula; the old draw peaked at 5x)."""
-    kwargs = {"num_features": 2048, "dtype": torch.float32}
-    exact_gp.sample_paths(2, **kwargs)  # first-touch of the draw's code and small buffers
-    growth, paths = _peak_growth(lambda: exact_gp.sample_paths(2000, **kwargs))
+    least what the paths hold and at most the formula's peak (the old draw peaked at 5x)."""
+    growth = _peak_growth_in_fresh_process(
+        "kwargs = {'num_features': 2048, 'dtype': torch.float32}\n"
+        "exact_gp.sample_paths(2, **kwargs)  # first touch of the draw's code and small buffers",
+        "exact_gp.sample_paths(2000, **kwargs)",
+    )
     held, peak = path_memory(
         num_paths=2000,
         num_features=2048,
@@ -256,23 +291,21 @@ def test_draw_peak_memory_stays_within_the_formula(exact_gp):
         dtype=torch.float32,
         solve_dtype=torch.float64,
     )
-    assert 0.9 * held < growth < 1.1 * peak, (held / 2**20, growth / 2**20, peak / 2**20)
-    del paths
+    assert held < growth < peak, (held / 2**20, growth / 2**20, peak / 2**20)
 
 
-def test_evaluating_many_rows_needs_bounded_scratch(exact_gp):
-    """All 2000 paths at once with gradients: the scratch stays near _EVAL_SCRATCH, where
+def test_evaluating_many_rows_needs_bounded_scratch():
+    """All 2000 paths at once with gradients: the scratch stays within _EVAL_SCRATCH, where
     gathering every row's basis would take 2000 x 4 x 2 x 1024 x 4 bytes = 66 MB more."""
-    paths = exact_gp.sample_paths(2000, num_features=2048, dtype=torch.float32)
-    obs = torch.randn(2000, 2, requires_grad=True)
-    act = torch.randn(2000, 1)
-    pid = torch.arange(2000)
-    paths(obs, act, pid).sum().backward()  # one-time costs (autograd, first touch) first
-    growth, _ = _peak_growth(lambda: paths(obs, act, pid).sum().backward())
-    assert paths.rows_per_chunk < 2000  # the evaluation is chunked at this size
-    # the resident set varies by process (the allocator's state): 75-88 MiB measured in
-    # different test processes; gathering every row's basis would need 64 + 66 = 130 MiB
-    assert growth < _EVAL_SCRATCH + 32 * 2**20, growth / 2**20
+    setup = (
+        "paths = exact_gp.sample_paths(2000, num_features=2048, dtype=torch.float32)\n"
+        "obs = torch.randn(2000, 2, requires_grad=True)\n"
+        "act, pid = torch.randn(2000, 1), torch.arange(2000)\n"
+        "assert paths.rows_per_chunk < 2000  # the evaluation is chunked at this size\n"
+        "paths(obs, act, pid).sum().backward()  # one-time costs (autograd, first touch) first"
+    )
+    growth = _peak_growth_in_fresh_process(setup, "paths(obs, act, pid).sum().backward()")
+    assert growth < _EVAL_SCRATCH, growth / 2**20
 
 
 @pytest.mark.parametrize("shared_basis", [False, True])
