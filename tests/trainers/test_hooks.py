@@ -280,21 +280,30 @@ def test_start_states_stop_the_optimisation_loop_when_no_update_is_due():
     assert refit.start_states(TensorDict()).batch_size == (4,)
 
 
-def _guard(fallback=None) -> tuple[UpdateGuard, UpdateStats]:
+def _guard(fallback=None, min_kept_fraction=0.0) -> tuple[UpdateGuard, UpdateStats]:
     """An UpdateGuard for its patience and fall-back alone (no parameters), patience 2."""
     stats = UpdateStats()
-    return UpdateGuard(stats, [], skip_patience=2, fallback=fallback), stats
+    guard = UpdateGuard(
+        stats, [], skip_patience=2, min_kept_fraction=min_kept_fraction, fallback=fallback
+    )
+    return guard, stats
+
+
+def _record(guard, stats, kept, rejected):
+    """One step's outputs as the Trainer hands them on: the loss's, then the guard's check."""
+    stats.add(loss_out(float(kept > 0), kept=kept, rejected=rejected, attempts=0, norm=1.0))
+    guard.after_step()
 
 
 def test_guard_ends_the_update_after_patience_skipped_steps_in_a_row():
     guard, stats = _guard()
     batch = TensorDict(batch_size=[4])
     assert guard.before_step(batch) is batch
-    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
-    stats.add(loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))  # the run resets
-    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    _record(guard, stats, kept=0, rejected=1.0)
+    _record(guard, stats, kept=3, rejected=0.5)  # the run resets
+    _record(guard, stats, kept=0, rejected=1.0)
     guard.before_step(batch)
-    stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+    _record(guard, stats, kept=0, rejected=1.0)
     with pytest.raises(StopIteration):  # two skipped steps in a row
         guard.before_step(batch)
 
@@ -320,12 +329,13 @@ def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
 def test_guard_falls_back_once_when_the_update_kept_nothing():
     calls = []
     guard, stats = _guard(lambda: calls.append(1) or True)
+    guard.before_step(TensorDict())
     for _ in range(2):
-        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        _record(guard, stats, kept=0, rejected=1.0)
     guard.before_step(TensorDict())  # fell back, goes on
     assert calls == [1] and stats.summary()["safe_fallbacks"] == 1
     for _ in range(2):
-        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        _record(guard, stats, kept=0, rejected=1.0)
     with pytest.raises(StopIteration):  # the restored policy is rejected too: once only
         guard.before_step(TensorDict())
     assert calls == [1]
@@ -335,14 +345,31 @@ def test_guard_falls_back_once_when_the_update_kept_nothing():
 def test_guard_does_not_fall_back_after_a_kept_step_or_without_a_safe_policy(restored):
     calls = []
     guard, stats = _guard(lambda: calls.append(1) or False)
+    guard.before_step(TensorDict())
     if restored:  # a kept step: the undo applies, not the fallback
         guard.fallback = lambda: calls.append(1) or True
-        stats.add(loss_out(1.0, kept=3, rejected=0.5, attempts=0, norm=1.0))
+        _record(guard, stats, kept=3, rejected=0.5)
     for _ in range(2):
-        stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
+        _record(guard, stats, kept=0, rejected=1.0)
     with pytest.raises(StopIteration):
         guard.before_step(TensorDict())
     assert calls == ([] if restored else [1]) and stats.safe_fallbacks == 0
+
+
+@pytest.mark.parametrize(("min_kept_fraction", "falls_back"), [(0.5, True), (0.0, False)])
+def test_guard_counts_steps_below_the_kept_fraction_as_keeping_nothing(
+    min_kept_fraction, falls_back
+):
+    """An update whose steps keep 1 of 10 trajectories never met a threshold of 0.5: with it,
+    patience runs out and the guard falls back; without it, those steps count as kept."""
+    calls = []
+    guard, stats = _guard(lambda: calls.append(1) or True, min_kept_fraction=min_kept_fraction)
+    guard.before_step(TensorDict())
+    for _ in range(2):
+        _record(guard, stats, kept=1, rejected=0.9)
+    guard.before_step(TensorDict())  # goes on either way: after a fall-back, or a kept step
+    assert calls == ([1] if falls_back else []) and stats.skipped == 0
+    assert stats.safe_fallbacks == int(falls_back)
 
 
 def test_episode_log_joins_the_episode_and_the_preceding_update():

@@ -26,9 +26,9 @@ def test_update_stats_summary():
     stats = UpdateStats()
     stats.add(loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
     stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
-    assert stats.consecutive_skipped == 1
+    assert (stats.last_num_kept, stats.last_kept_fraction) == (0.0, 0.0)
     stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
-    assert stats.consecutive_skipped == 0
+    assert (stats.last_num_kept, stats.last_kept_fraction) == (4.0, 1.0)
     summary = stats.summary()
     assert summary == {
         "expected_return": 2.0,  # the last step that kept a trajectory

@@ -315,11 +315,16 @@ class UpdateGuard(TrainerHookBase):
       on the predicted violation rate: it changes which parameters are kept, never which
       trajectories the estimate averages. An update's first step forgets the previous one.
     - **Patience** (before each step, ``process_optim_batch``): after ``skip_patience``
-      steps in a row that kept nothing the update ends, since without a gradient the policy
-      cannot change and only the next real episode's data can help.
-    - **Fall-back**: if nothing at all was kept when patience runs out, ``fallback`` is
-      called once per update (e.g. :meth:`LastSafePolicy.restore`, the last policy the real
-      system showed to be safe); if it replaced the policy, the update goes on from there.
+      steps in a row that kept too few (nothing, or less than ``min_kept_fraction``) the
+      update ends, since the policy cannot leave such a point and only the next real
+      episode's data can help.
+    - **Fall-back**: if no step of the update kept enough when patience runs out,
+      ``fallback`` is called once per update (e.g. :meth:`LastSafePolicy.restore`, the last
+      policy the real system showed to be safe); if it replaced the policy, the update goes
+      on from there. Counting a step that keeps a few lucky trajectories as kept would leave
+      the policy where the model predicts it violates from nearly every start: on the
+      cart-pole, 9 updates that kept 0.2-2 % of their trajectories and never fell back were
+      each followed by a violating real episode (docs/notes/2026-12-20-more-paths-fixed-samples.md).
 
     Args:
         stats: the update's :class:`~.metrics.UpdateStats` (read; the fall-backs counted).
@@ -351,6 +356,8 @@ class UpdateGuard(TrainerHookBase):
         self.fallback = fallback
         self.last_kept: list[torch.Tensor] | None = None  # the undo point
         self._evaluated: list[torch.Tensor] = []
+        self.infeasible_in_a_row = 0  # steps that kept too few, since the last that did not
+        self.any_feasible = False  # whether a step of this update kept enough
 
     def before_step(self, batch: TensorDictBase) -> TensorDictBase:
         """Ends the update when patience is out (``StopIteration``), else records the
@@ -358,9 +365,10 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.steps == 0:
             self.last_kept = None
-        if stats.consecutive_skipped >= self.skip_patience:
-            nothing_kept = stats.skipped == stats.steps
-            if not (nothing_kept and stats.safe_fallbacks == 0 and self._fall_back()):
+            self.infeasible_in_a_row, self.any_feasible = 0, False
+        if self.infeasible_in_a_row >= self.skip_patience:
+            first_fallback = not self.any_feasible and stats.safe_fallbacks == 0
+            if not (first_fallback and self._fall_back()):
                 raise StopIteration
         self._evaluated = [p.detach().clone() for p in self.params]
         return batch
@@ -370,7 +378,10 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.last_num_kept > 0 and stats.last_kept_fraction >= self.min_kept_fraction:
             self.last_kept = self._evaluated
-        elif self.last_kept is not None:
+            self.infeasible_in_a_row, self.any_feasible = 0, True
+            return
+        self.infeasible_in_a_row += 1
+        if self.last_kept is not None:
             with torch.no_grad():
                 for param, kept in zip(self.params, self.last_kept, strict=True):
                     param.copy_(kept)
@@ -379,7 +390,7 @@ class UpdateGuard(TrainerHookBase):
         if self.fallback is None or not self.fallback():
             return False
         self.stats.safe_fallbacks += 1
-        self.stats.consecutive_skipped = 0
+        self.infeasible_in_a_row = 0
         return True
 
     def register(self, trainer: Trainer, name: str = "update_guard") -> None:

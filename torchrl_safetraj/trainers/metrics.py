@@ -57,8 +57,8 @@ class UpdateStats:
         ...                  expected_return=torch.tensor(0.0), resample_attempts=torch.tensor(10.0),
         ...                  grad_norm=torch.tensor(0.0))
         >>> stats.add(out)
-        >>> stats.consecutive_skipped, stats.last_kept_fraction, stats.summary()["skipped_updates"]
-        (1, 0.0, 1)
+        >>> stats.last_num_kept, stats.last_kept_fraction, stats.summary()["skipped_updates"]
+        (0.0, 0.0, 1)
     """
 
     def __init__(self) -> None:
@@ -67,7 +67,6 @@ class UpdateStats:
     def reset(self) -> None:
         self.steps = 0
         self.skipped = 0
-        self.consecutive_skipped = 0
         self.safe_fallbacks = 0
         self.expected_return = math.nan
         self.frac_rejected = 0.0
@@ -83,7 +82,6 @@ class UpdateStats:
         self.steps += 1
         kept = float(out["num_kept"])
         self.skipped += kept == 0
-        self.consecutive_skipped = self.consecutive_skipped + 1 if kept == 0 else 0
         if kept > 0:
             self.expected_return = float(out["expected_return"])
         self.last_num_kept = kept
