@@ -372,6 +372,18 @@ def test_guard_counts_steps_below_the_kept_fraction_as_keeping_nothing(
     assert stats.safe_fallbacks == int(falls_back)
 
 
+def test_guard_goes_on_below_the_kept_fraction_without_a_safe_policy():
+    """Steps that keep a few trajectories still have a gradient: with nothing to fall back to,
+    the update goes on (ending it left a cart-pole run at a violating policy for 8 episodes)."""
+    calls = []
+    guard, stats = _guard(lambda: calls.append(1) or False, min_kept_fraction=0.5)
+    guard.before_step(TensorDict())
+    for _ in range(4):
+        _record(guard, stats, kept=1, rejected=0.9)
+        guard.before_step(TensorDict())  # no StopIteration
+    assert calls == [1, 1, 1] and stats.safe_fallbacks == 0
+
+
 def test_episode_log_joins_the_episode_and_the_preceding_update():
     task = get_task("cartpole")
     env = make_real_env(task)

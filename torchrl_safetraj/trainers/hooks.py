@@ -314,17 +314,17 @@ class UpdateGuard(TrainerHookBase):
       episode (docs/notes/2026-12-17-reward-width.md). The threshold is a chance constraint
       on the predicted violation rate: it changes which parameters are kept, never which
       trajectories the estimate averages. An update's first step forgets the previous one.
-    - **Patience** (before each step, ``process_optim_batch``): after ``skip_patience``
-      steps in a row that kept too few (nothing, or less than ``min_kept_fraction``) the
-      update ends, since the policy cannot leave such a point and only the next real
+    - **Fall-back** (before each step, ``process_optim_batch``): if the last
+      ``skip_patience`` steps kept too few (nothing, or less than ``min_kept_fraction``) and
+      no step of the update kept enough, ``fallback`` is called (e.g.
+      :meth:`LastSafePolicy.restore`, the last policy the real system showed to be safe),
+      until it replaces the policy once per update; the update goes on from there. Steps
+      that keep a few lucky trajectories count as too few: on the cart-pole, 9 updates that
+      kept 0.2-2 % of their trajectories and so never fell back were each followed by a
+      violating real episode (docs/notes/2026-12-20-more-paths-fixed-samples.md).
+    - **Patience**: after ``skip_patience`` steps in a row that kept nothing the update
+      ends, since without a gradient the policy cannot change and only the next real
       episode's data can help.
-    - **Fall-back**: if no step of the update kept enough when patience runs out,
-      ``fallback`` is called once per update (e.g. :meth:`LastSafePolicy.restore`, the last
-      policy the real system showed to be safe); if it replaced the policy, the update goes
-      on from there. Counting a step that keeps a few lucky trajectories as kept would leave
-      the policy where the model predicts it violates from nearly every start: on the
-      cart-pole, 9 updates that kept 0.2-2 % of their trajectories and never fell back were
-      each followed by a violating real episode (docs/notes/2026-12-20-more-paths-fixed-samples.md).
 
     Args:
         stats: the update's :class:`~.metrics.UpdateStats` (read; the fall-backs counted).
@@ -356,7 +356,8 @@ class UpdateGuard(TrainerHookBase):
         self.fallback = fallback
         self.last_kept: list[torch.Tensor] | None = None  # the undo point
         self._evaluated: list[torch.Tensor] = []
-        self.infeasible_in_a_row = 0  # steps that kept too few, since the last that did not
+        self.infeasible_in_a_row = 0  # steps in a row that kept too few (see min_kept_fraction)
+        self.empty_in_a_row = 0  # steps in a row that kept nothing
         self.any_feasible = False  # whether a step of this update kept enough
 
     def before_step(self, batch: TensorDictBase) -> TensorDictBase:
@@ -365,11 +366,15 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.steps == 0:
             self.last_kept = None
-            self.infeasible_in_a_row, self.any_feasible = 0, False
-        if self.infeasible_in_a_row >= self.skip_patience:
-            first_fallback = not self.any_feasible and stats.safe_fallbacks == 0
-            if not (first_fallback and self._fall_back()):
-                raise StopIteration
+            self.infeasible_in_a_row, self.empty_in_a_row, self.any_feasible = 0, 0, False
+        if (
+            self.infeasible_in_a_row >= self.skip_patience
+            and not self.any_feasible
+            and stats.safe_fallbacks == 0
+        ):
+            self._fall_back()
+        if self.empty_in_a_row >= self.skip_patience:
+            raise StopIteration
         self._evaluated = [p.detach().clone() for p in self.params]
         return batch
 
@@ -378,9 +383,10 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.last_num_kept > 0 and stats.last_kept_fraction >= self.min_kept_fraction:
             self.last_kept = self._evaluated
-            self.infeasible_in_a_row, self.any_feasible = 0, True
+            self.infeasible_in_a_row, self.empty_in_a_row, self.any_feasible = 0, 0, True
             return
         self.infeasible_in_a_row += 1
+        self.empty_in_a_row = self.empty_in_a_row + 1 if stats.last_num_kept == 0 else 0
         if self.last_kept is not None:
             with torch.no_grad():
                 for param, kept in zip(self.params, self.last_kept, strict=True):
@@ -390,7 +396,7 @@ class UpdateGuard(TrainerHookBase):
         if self.fallback is None or not self.fallback():
             return False
         self.stats.safe_fallbacks += 1
-        self.infeasible_in_a_row = 0
+        self.infeasible_in_a_row = self.empty_in_a_row = 0
         return True
 
     def register(self, trainer: Trainer, name: str = "update_guard") -> None:
