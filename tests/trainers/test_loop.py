@@ -251,6 +251,8 @@ def test_a_run_killed_inside_the_first_update_resumes_from_its_checkpoint(tmp_pa
     killed_at = run.checkpoint_metadata(path)
     assert killed_at["episodes_done"] == 1 and 3 <= killed_at["update_steps"] < K
     saved_update = Checkpoint.read_component(path, "trainer_module.run_state")["update"]
+    guard_state = Checkpoint.read_component(path, "trainer_module.update_progress")
+    assert tuple(guard_state["in_a_row"]) == (0, 0)  # penalty mode: every step keeps all
     assert [r["episode"] for r in run.read_metrics()] == [-1]
 
     calm = dataclasses.replace(config, checkpoint_interval=600.0)

@@ -87,7 +87,7 @@ class TrainConfig:
     fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
     path_pool: int | None = None  #: Q >= P functions drawn once per update, P per step; 0: no pool.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
-    skip_patience: int = 3  #: end an update after this many steps in a row keeping too few.
+    skip_patience: int = 3  #: steps in a row all rejected that end an update (docs/train.md).
     min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
     # float32 for the Panda too: with the linear mean and the joint limits its 50-step gradients
     # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)

@@ -358,7 +358,6 @@ class UpdateGuard(TrainerHookBase):
         self._evaluated: list[torch.Tensor] = []
         self.infeasible_in_a_row = 0  # steps in a row that kept too few (see min_kept_fraction)
         self.empty_in_a_row = 0  # steps in a row that kept nothing
-        self.any_feasible = False  # whether a step of this update kept enough
 
     def before_step(self, batch: TensorDictBase) -> TensorDictBase:
         """Ends the update when patience is out (``StopIteration``), else records the
@@ -366,10 +365,10 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.steps == 0:
             self.last_kept = None
-            self.infeasible_in_a_row, self.empty_in_a_row, self.any_feasible = 0, 0, False
+            self.infeasible_in_a_row = self.empty_in_a_row = 0
         if (
             self.infeasible_in_a_row >= self.skip_patience
-            and not self.any_feasible
+            and self.last_kept is None  # no step of this update kept enough
             and stats.safe_fallbacks == 0
         ):
             self._fall_back()
@@ -383,7 +382,7 @@ class UpdateGuard(TrainerHookBase):
         stats = self.stats
         if stats.last_num_kept > 0 and stats.last_kept_fraction >= self.min_kept_fraction:
             self.last_kept = self._evaluated
-            self.infeasible_in_a_row, self.empty_in_a_row, self.any_feasible = 0, 0, True
+            self.infeasible_in_a_row = self.empty_in_a_row = 0
             return
         self.infeasible_in_a_row += 1
         self.empty_in_a_row = self.empty_in_a_row + 1 if stats.last_num_kept == 0 else 0
