@@ -320,7 +320,7 @@ class UpdateGuard(TrainerHookBase):
       :meth:`LastSafePolicy.restore`, the last policy the real system showed to be safe),
       until it replaces the policy once per update; the update goes on from there. Steps
       that keep a few lucky trajectories count as too few: on the cart-pole, 9 updates that
-      kept 0.2-2 % of their trajectories and so never fell back were each followed by a
+      kept 0.2-2.3 % of their trajectories and so never fell back were each followed by a
       violating real episode (docs/notes/2026-12-20-more-paths-fixed-samples.md).
     - **Patience**: after ``skip_patience`` steps in a row that kept nothing the update
       ends, since without a gradient the policy cannot change and only the next real
