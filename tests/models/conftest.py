@@ -30,10 +30,15 @@ def toy_data():
     return toy_transitions(60)
 
 
-@pytest.fixture(scope="session")
-def exact_gp(toy_data):
+def fit_exact_gp() -> GPDynamics:
+    """The ``exact_gp`` fixture's model (also built in the memory tests' fresh processes)."""
     torch.manual_seed(0)
-    return GPDynamics(2, 1).fit(toy_data)
+    return GPDynamics(2, 1).fit(toy_transitions(60))
+
+
+@pytest.fixture(scope="session")
+def exact_gp():
+    return fit_exact_gp()
 
 
 @pytest.fixture(scope="session")

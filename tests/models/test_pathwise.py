@@ -222,11 +222,9 @@ def _peak_growth(fn) -> int:
 _FRESH_PROCESS = """
 import sys, torch
 sys.path[:0] = [{here!r}]
-from conftest import toy_transitions
+from conftest import fit_exact_gp
 from test_pathwise import _peak_growth
-from torchrl_safetraj.models import GPDynamics
-torch.manual_seed(0)
-exact_gp = GPDynamics(2, 1).fit(toy_transitions(60))
+exact_gp = fit_exact_gp()
 {setup}
 print(_peak_growth(lambda: {measured})[0])
 """

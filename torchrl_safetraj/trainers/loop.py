@@ -297,7 +297,9 @@ class UpdateProgress(TrainerHookBase):
             "elapsed_s": time.perf_counter() - self.refit.started if running else 0.0,
             "start": self.refit.start.to_dict() if running else {},
             "last_kept": self.guard.last_kept if running else None,
-            "in_a_row": (self.guard.infeasible_in_a_row, self.guard.empty_in_a_row),
+            "in_a_row": (self.guard.infeasible_in_a_row, self.guard.empty_in_a_row)
+            if running
+            else (0, 0),
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -499,8 +501,8 @@ class Run:
         env draws fresh paths from the restored model."""
         exp = self.exp
         vars(self.update.stats).update(resumed["stats"])
-        self.guard.last_kept = resumed["last_kept"]
         guard = self.guard
+        guard.last_kept = resumed["last_kept"]
         guard.infeasible_in_a_row, guard.empty_in_a_row = resumed.get("in_a_row", (0, 0))
         self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
         self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
