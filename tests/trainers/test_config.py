@@ -80,6 +80,7 @@ def test_names_and_paths():
         ({"num_paths": True}, r"num_paths must be an integer >= 1, got True"),
         ({"lr": 0.0}, r"lr must be a positive number, got 0.0"),
         ({"lr_decay": 1.5}, r"lr_decay must be a number in \(0, 1\], got 1.5"),
+        ({"gradient_decay": 0.0}, r"gradient_decay must be a number in \(0, 1\], got 0.0"),
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
         ({"policy_lengthscale": 0.0}, r"policy_lengthscale must be a positive number, got 0.0"),
         ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),

@@ -104,6 +104,7 @@ class TrainConfig:
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
+    gradient_decay: float = 1.0  #: lambda in (0, 1]: gradients through k imagined steps times lambda^k.
     reward_width_start: float | None = None  #: imagined reward width at each update's start.
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
@@ -222,8 +223,10 @@ class TrainConfig:
             raise ValueError(
                 f"min_kept_fraction must be a number in [0, 1), got {self.min_kept_fraction!r}."
             )
-        if not _is_number(self.lr_decay) or not 0 < self.lr_decay <= 1:
-            raise ValueError(f"lr_decay must be a number in (0, 1], got {self.lr_decay!r}.")
+        for name in ("lr_decay", "gradient_decay"):
+            value = getattr(self, name)
+            if not _is_number(value) or not 0 < value <= 1:
+                raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
         for name in ("fixed_samples", "video", "progress"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")

@@ -35,7 +35,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorDictRoundRobinWriter
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.record.loggers import Logger, WandbLogger
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase, UpdateWeights
 
@@ -72,6 +72,7 @@ from torchrl_safetraj.trainers.metrics import UpdateStats
 from torchrl_safetraj.trainers.plots import plot_runs
 from torchrl_safetraj.trainers.progress import Progress
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
+from torchrl_safetraj.transforms.gradient import GradientDecay
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
 
@@ -122,7 +123,10 @@ def build(config: TrainConfig) -> Experiment:
             # a pool is drawn once per update (ModelRefit), never per step
             resample_on_reset=not (config.fixed_samples or config.path_pool),
         ),
-        SafetyRejection(task.violation),  # flags only: the loss masks, never resets
+        Compose(
+            SafetyRejection(task.violation),  # flags only: the loss masks, never resets
+            GradientDecay(config.gradient_decay),
+        ),
     )
     policy, actor = make_actor(config, task)
     loss = PILCOLoss(
