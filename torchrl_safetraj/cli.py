@@ -98,7 +98,7 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         help_text = f"{docs[field.name].rstrip('.')}{choices}"
         if "(default:" not in help_text:  # a field's doc may say its default itself
             help_text += f" (default: {shown})"
-        if field.type == "bool":
+        if field.type in ("bool", "bool | None"):
             parser.add_argument(
                 flag,
                 action=argparse.BooleanOptionalAction,

@@ -11,6 +11,9 @@ symbol (paper)         here
                        signal variance: the weights carry the scale)
 :math:`g`              ``loc + scale * (9 sin z + sin 3z) / 8`` (PILCO's saturation),
                        then clamped into ``action_limits(x)`` if given
+:math:`u_{fb}(x)`      optional ``feedback(observation)``, in action units, added to ``z``
+                       as ``u_fb / (1.5 scale)`` (``1.5 = sat'(0)``): near the goal, with a
+                       small network sum, the action is ``loc + u_fb`` (:mod:`.feedback`)
 =====================  ========================================================
 
 One network per action dimension ``u`` (Sec. V): every parameter carries a leading
@@ -40,12 +43,15 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import softplus
 
+from torchrl_safetraj.modules.feedback import GoalFeedback
 from torchrl_safetraj.tasks.base import Task
 
 #: default initial length-scale, as in the PILCO toolbox's cart-pole settings.
 _INIT_LENGTHSCALE = 1.0
 #: initial weight std: with the fan-in scaling, about that of the initial sum (docs/train.md).
 _INIT_WEIGHT_STD = 0.3
+#: slope of ``saturate`` at 0: ``(9 + 3) / 8``.
+_SATURATION_SLOPE = 1.5
 
 
 def saturate(z: Tensor) -> Tensor:
@@ -75,6 +81,9 @@ class RBFPolicy(nn.Module):
         action_limits: optional ``(*batch, D) -> (low, high)``, state-dependent bounds inside
             ``[low, high]`` that the squashed action is clamped into (``task.action_limits``
             of a task that has them; the clamp passes no gradient where it binds).
+        feedback: optional module ``(*batch, D) -> (*batch, U)`` whose output (in action
+            units) is added to the network's sum before the squashing, e.g. a
+            :class:`~torchrl_safetraj.modules.feedback.GoalFeedback`.
 
     Centres start at standard-normal draws in feature space; use :meth:`for_task` to spread
     them over a task's operating region.
@@ -102,6 +111,7 @@ class RBFPolicy(nn.Module):
         init_weight_std: float = _INIT_WEIGHT_STD,
         init_lengthscale: float = _INIT_LENGTHSCALE,
         action_limits: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None,
+        feedback: nn.Module | None = None,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -144,6 +154,7 @@ class RBFPolicy(nn.Module):
         # a buffer, so a checkpoint of the unscaled policy fails to load instead of acting
         # sqrt(N_c) times weaker
         self.register_buffer("fan_in_scale", torch.tensor(num_centers**-0.5))
+        self.feedback = feedback
 
     @classmethod
     def for_task(
@@ -153,6 +164,7 @@ class RBFPolicy(nn.Module):
         num_centers: int | None = None,
         init_weight_std: float | None = None,
         init_lengthscale: float | None = None,
+        goal_feedback: bool | None = None,
     ) -> RBFPolicy:
         """Builds the policy for ``task``: its features, action bounds and operating region.
 
@@ -177,6 +189,9 @@ class RBFPolicy(nn.Module):
                 (default: the task's ``policy_init_weight_std``).
             init_lengthscale: initial length-scale of every feature (default: the task's
                 ``policy_lengthscale``).
+            goal_feedback: add :meth:`GoalFeedback.for_task` (gain zero until set, e.g. by
+                the LQR of a model: :class:`~torchrl_safetraj.trainers.hooks.GoalFeedbackLQR`);
+                default: whether the task has a ``goal_state``.
 
         The defaults are those of ``safetraj train``, so a script built from the library
         starts from the same policy as the command.
@@ -196,6 +211,8 @@ class RBFPolicy(nn.Module):
             init_weight_std = task.policy_init_weight_std
         if init_lengthscale is None:
             init_lengthscale = task.policy_lengthscale
+        if goal_feedback is None:
+            goal_feedback = task.goal_state is not None
         policy = cls(
             task.obs_dim,
             task.action_dim,
@@ -206,6 +223,7 @@ class RBFPolicy(nn.Module):
             init_weight_std=init_weight_std,
             init_lengthscale=init_lengthscale,
             action_limits=None if task.action_limits_fn is None else task.action_limits,
+            feedback=GoalFeedback.for_task(task) if goal_feedback else None,
         )
         noise = torch.randn(task.action_dim, num_centers, task.obs_dim)
         with torch.no_grad():
@@ -228,6 +246,8 @@ class RBFPolicy(nn.Module):
         scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
         kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))
         z = (kernel * self.weights).sum(-1) * self.fan_in_scale
+        if self.feedback is not None:
+            z = z + self.feedback(observation) / (_SATURATION_SLOPE * self.action_scale)
         action = self.action_loc + self.action_scale * saturate(z)
         if self.action_limits is None:
             return action

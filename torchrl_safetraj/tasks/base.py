@@ -69,10 +69,19 @@ class Task:
             state-dependent bounds inside ``[action_low, action_high]`` (the Panda's keep its
             position targets inside the joint limits); ``None`` means the static bounds. The
             policy of :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` clamps into them.
+        goal_state: optional equilibrium ``(D,)`` to hold at the target (the cart-pole's
+            upright); the policy then gets a gated linear feedback around it
+            (:class:`~torchrl_safetraj.modules.feedback.GoalFeedback`) whose gain is the LQR
+            gain of the learned model's linearisation there. ``None``: no such term.
+        goal_gate_width: ``(D,)``, where the feedback acts: its gate is
+            ``exp(-1/2 sum (e_j / w_j)^2)`` of the error ``e`` to the goal (``inf``: not gated).
+        goal_state_cost: ``(D,)``, the diagonal of the LQR state cost ``Q``.
+        goal_action_cost: ``(U,)``, the diagonal of the LQR action cost ``R``.
+        periodic_dims: indices of angle dimensions, wrapped into ``[-pi, pi)`` in the error.
 
     Raises:
-        ValueError: if ``operating_std`` is not of shape ``(D,)``, or ``success_steps`` is not
-            a positive integer.
+        ValueError: if ``operating_std`` is not of shape ``(D,)``, ``success_steps`` is not
+            a positive integer, or a ``goal_state`` comes without its gate and costs.
     """
 
     name: str
@@ -97,6 +106,11 @@ class Task:
     policy_lengthscale: float = 1.0
     policy_init_weight_std: float = 0.3
     action_limits_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
+    goal_state: Tensor | None = None
+    goal_gate_width: Tensor | None = None
+    goal_state_cost: Tensor | None = None
+    goal_action_cost: Tensor | None = None
+    periodic_dims: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
@@ -113,6 +127,23 @@ class Task:
                 f"Task {self.name!r}: success_steps must be an integer >= 1 (1: one state "
                 f"within success_tolerance is enough), got {self.success_steps!r}."
             )
+        if self.goal_state is not None:
+            self._check_goal()
+
+    def _check_goal(self) -> None:
+        shapes = {
+            "goal_state": (self.obs_dim,),
+            "goal_gate_width": (self.obs_dim,),
+            "goal_state_cost": (self.obs_dim,),
+            "goal_action_cost": (self.action_dim,),
+        }
+        for name, shape in shapes.items():
+            value = getattr(self, name)
+            if value is None or tuple(value.shape) != shape:
+                got = None if value is None else tuple(value.shape)
+                raise ValueError(
+                    f"Task {self.name!r}: a goal_state needs {name} of shape {shape}, got {got}."
+                )
 
     # -- the three state functions -------------------------------------------------
     def reward(self, obs: Tensor, *, width: float | None = None) -> Tensor:

@@ -307,6 +307,12 @@ def make_cartpole_task(**params: float) -> Task:
         policy_centers=50,
         policy_lengthscale=0.5,
         policy_init_weight_std=0.0,
+        # the hold: LQR feedback at the upright within about 0.4 rad and 3 rad/s of it
+        goal_state=torch.tensor([0.0, math.pi, 0.0, 0.0]),
+        goal_gate_width=torch.tensor([math.inf, 0.4, math.inf, 3.0]),
+        goal_state_cost=torch.tensor([5.0, 20.0, 0.5, 0.5]),
+        goal_action_cost=torch.tensor([0.02]),
+        periodic_dims=(1,),
     )
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
-from torchrl_safetraj.tasks import TASKS
+from torchrl_safetraj.tasks import TASKS, get_task
 
 SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -41,6 +41,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
+        "goal_feedback": True,
     },
     "panda": {
         "episodes": 25,
@@ -55,6 +56,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
+        "goal_feedback": False,
     },
 }
 
@@ -100,11 +102,12 @@ class TrainConfig:
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
     policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.
     init_weight_std: float | None = None  #: std of the initial RBF weights; 0: zero action.
+    goal_feedback: bool | None = None  #: add LQR feedback at the task's goal, gain from the model.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
     lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
-    gradient_decay: float = 1.0  #: lambda in (0, 1]: gradients through k imagined steps times lambda^k.
+    gradient_decay: float = 1.0  #: lambda in (0, 1]: gradient through k imagined steps x lambda^k.
     reward_width_start: float | None = None  #: imagined reward width at each update's start.
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
@@ -148,8 +151,6 @@ class TrainConfig:
             for key, value in TASK_DEFAULTS[self.task].items()
             if getattr(self, key) is None
         }
-        from torchrl_safetraj.tasks import get_task
-
         task = get_task(self.task)
         for key, attribute in TASK_POLICY_FIELDS.items():
             if getattr(self, key) is None:
@@ -183,6 +184,10 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
+        if self.goal_feedback and get_task(self.task).goal_state is None:
+            raise ValueError(
+                f"goal_feedback needs a task with a goal_state to hold; {self.task!r} has none."
+            )
         if self.threads is not None:
             _integer("threads", self.threads, 1)
         if not _is_number(self.checkpoint_interval) or self.checkpoint_interval < 0:
@@ -227,7 +232,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not 0 < value <= 1:
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
-        for name in ("fixed_samples", "video", "progress"):
+        for name in ("fixed_samples", "video", "progress", "goal_feedback"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
         for name in ("output_dir", "name"):

@@ -9,7 +9,9 @@ Trainer stage               here
 ``pre_steps_log``           :class:`EpisodeLog`: score the episode, write its metrics row
 ``pre_optim_steps``         :class:`ModelRefit`: refit the dynamics model on all data, redraw
                             the paths (and start states); its ``on_start`` restarts the
-                            learning-rate schedule (:func:`restart_lr_schedule`)
+                            learning-rate schedule (:func:`restart_lr_schedule`);
+                            :class:`GoalFeedbackLQR`: the policy's goal feedback gain from the
+                            refitted model
 ``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input;
                             :meth:`UpdateGuard.before_step`: patience, fall-back
 ``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
@@ -52,6 +54,7 @@ from torchrl.trainers import (
     TrainerHookBase,
 )
 
+from torchrl_safetraj.modules.feedback import GoalFeedback, linearise, lqr_gain
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.evaluate import episode_metrics
 from torchrl_safetraj.trainers.metrics import UPDATE_COLUMNS, UpdateStats
@@ -213,6 +216,70 @@ class ModelRefit(TrainerHookBase):
     def register(self, trainer: Trainer, name: str = "model_refit") -> None:
         trainer.register_op("pre_optim_steps", self)
         trainer.register_op("process_optim_batch", self.start_states)
+
+
+class GoalFeedbackLQR(TrainerHookBase):
+    """After every refit: the policy's goal feedback gain is the LQR gain of the new model.
+
+    The model's mean delta is linearised at the task's goal state and the middle of the
+    action range (:func:`~torchrl_safetraj.modules.feedback.linearise`), and
+    :func:`~torchrl_safetraj.modules.feedback.lqr_gain` over the task's horizon with its
+    ``goal_state_cost`` and ``goal_action_cost`` gives the gain the update starts from (Adam
+    refines it with the rest of the policy). A linearisation far from every datum is the
+    prior's and means nothing (on the cart-pole, gains of 3-72 N/rad against the true 30), so
+    until the data hold ``min_states`` states where the feedback's gate is above 1/2 the gain
+    is zero and the policy is the RBF network alone. The count goes into the update's
+    ``goal_states`` column.
+
+    Args:
+        state: the :class:`RunState`.
+        model: the dynamics model (``predict(observation, action)``), fitted before this runs.
+        feedback: the policy's :class:`~torchrl_safetraj.modules.feedback.GoalFeedback`.
+        replay_buffer: all real transitions so far.
+        task: the task (goal, costs, horizon, action bounds).
+
+    Keyword Args:
+        min_states: data states inside the gate needed before the model's gain is used.
+    """
+
+    def __init__(
+        self,
+        *,
+        state: RunState,
+        model,
+        feedback: GoalFeedback,
+        replay_buffer,
+        task: Task,
+        min_states: int = 5,
+    ) -> None:
+        self.state = state
+        self.model = model
+        self.feedback = feedback
+        self.replay_buffer = replay_buffer
+        self.task = task
+        self.min_states = min_states
+
+    def __call__(self) -> None:
+        if not self.state.updating:
+            return
+        obs = self.replay_buffer[:]["observation"].to(self.feedback.goal)
+        error = self.feedback.error(obs)
+        near = int((error * self.feedback.inv_gate_width).pow(2).sum(-1).lt(2 * math.log(2)).sum())
+        self.state.update["goal_states"] = near
+        gain = torch.zeros_like(self.feedback.gain)
+        if near >= self.min_states:
+            dtype = self.model.dtype
+            goal = self.task.goal_state.to(dtype)
+            action = ((self.task.action_low + self.task.action_high) / 2).to(dtype)
+            A, B = linearise(self.model, goal, action)
+            Q = torch.diag(self.task.goal_state_cost).to(A)
+            R = torch.diag(self.task.goal_action_cost).to(A)
+            gain = lqr_gain(A, B, Q, R, horizon=self.task.horizon)
+        with torch.no_grad():
+            self.feedback.gain.copy_(gain)
+
+    def register(self, trainer: Trainer, name: str = "goal_feedback_lqr") -> None:
+        trainer.register_op("pre_optim_steps", self)
 
 
 class LastSafePolicy(TrainerHookBase):

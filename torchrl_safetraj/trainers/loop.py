@@ -56,6 +56,7 @@ from torchrl_safetraj.trainers.evaluate import (
 )
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
+    GoalFeedbackLQR,
     LastSafePolicy,
     ModelRefit,
     PolicyEvaluation,
@@ -200,6 +201,7 @@ def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictMo
         num_centers=config.num_centers,
         init_weight_std=config.init_weight_std,
         init_lengthscale=config.policy_lengthscale,
+        goal_feedback=config.goal_feedback,
     ).to(getattr(torch, config.dtype))
     return policy, TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
 
@@ -406,6 +408,14 @@ class Run:
             on_start=self._on_update_start,
         )
         self.refit.register(trainer)
+        if exp.policy.feedback is not None:
+            GoalFeedbackLQR(
+                state=state,
+                model=exp.model,
+                feedback=exp.policy.feedback,
+                replay_buffer=exp.replay_buffer,
+                task=exp.task,
+            ).register(trainer)
         self.guard = UpdateGuard(
             stats,
             [p for group in exp.optimizer.param_groups for p in group["params"]],

@@ -41,6 +41,7 @@ METRIC_COLUMNS = (
     "model_fit_s",
     "policy_opt_s",
     "num_data",
+    "goal_states",
 )
 #: the columns that describe the policy update before the episode (NaN after none).
 UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]
