@@ -3,22 +3,27 @@
 The components snap into ordinary TorchRL scripts: a GP world model
 (:class:`GPWorldModel`, or :class:`PathwiseWorldModel` of any dynamics model such as
 :class:`EnsembleDynamics`), the imagined env (:class:`PathwiseModelEnv`), the constraint
-transform (:class:`SafetyRejection`), the PILCO loss (:class:`PILCOLoss`) and the RBF
-policy (:class:`RBFPolicy`); :class:`GPDynamics` is the GP dynamics model they are built on.
+transform (:class:`SafetyRejection`), the soft-horizon transform (:class:`GradientDecay`),
+the PILCO loss (:class:`PILCOLoss`) and the RBF policy (:class:`RBFPolicy`, optionally with a
+:class:`GoalFeedback`); :class:`GPDynamics` is the GP dynamics model they are built on.
 """
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.ensemble import EnsembleDynamics
 from torchrl_safetraj.models.gp import GPDynamics
 from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
+from torchrl_safetraj.modules.feedback import GoalFeedback
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
+from torchrl_safetraj.transforms.gradient import GradientDecay
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
 __all__ = [
     "EnsembleDynamics",
     "GPDynamics",
     "GPWorldModel",
+    "GoalFeedback",
+    "GradientDecay",
     "PILCOLoss",
     "PathwiseModelEnv",
     "PathwiseWorldModel",

@@ -83,3 +83,14 @@ def test_one_success_step_is_one_state_near_the_target(hold_task):
 def test_success_steps_below_one_are_refused(box_task):
     with pytest.raises(ValueError, match=r"Task 'box': success_steps must be an integer >= 1"):
         dataclasses.replace(box_task, success_steps=0)
+
+
+def test_a_goal_state_needs_its_gate_and_costs(box_task):
+    goal = {"goal_state": torch.zeros(2), "goal_gate_width": torch.ones(2)}
+    with pytest.raises(
+        ValueError, match=r"a goal_state needs goal_state_cost of shape \(2,\), got None"
+    ):
+        dataclasses.replace(box_task, **goal)
+    costs = {"goal_state_cost": torch.ones(2), "goal_action_cost": torch.ones(2)}
+    with pytest.raises(ValueError, match=r"goal_action_cost of shape \(1,\), got \(2,\)"):
+        dataclasses.replace(box_task, **goal, **costs)

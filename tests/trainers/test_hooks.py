@@ -9,13 +9,17 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from tests.conftest import LinearGP
 from tests.trainers.test_metrics import loss_out
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.modules import RBFPolicy
+from torchrl_safetraj.modules.feedback import lqr_gain
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
+    GoalFeedbackLQR,
     LastSafePolicy,
     ModelRefit,
     PolicyEvaluation,
@@ -468,3 +472,45 @@ def _short_episode() -> TensorDict:
         },
         batch_size=[3],
     )
+
+
+@pytest.mark.parametrize("near", [4, 5])
+def test_goal_feedback_gain_is_the_models_lqr_once_the_data_reach_the_goal(near):
+    """The TEST MOCK linear model (mean delta ``A x + B u``) makes the expected gain exact."""
+    task = get_task("cartpole")
+    gen = torch.Generator().manual_seed(0)
+    A = 0.1 * torch.randn(4, 4, generator=gen, dtype=torch.float64)
+    B = torch.tensor([[0.0], [0.01], [0.1], [0.3]], dtype=torch.float64)
+    state = RunState(random_episodes=1, episodes=1)
+    state.episodes_done, state.update = 1, {}
+    policy = RBFPolicy.for_task(task)
+    goal = task.goal_state
+    # `near` states inside the gate (0.1 rad, 0.5 rad/s off the upright), 20 hanging ones
+    obs = torch.cat([goal + torch.tensor([0.3, 0.1, 0.5, 0.5]) * torch.ones(near, 4),
+                     0.1 * torch.randn(20, 4, generator=gen)])  # fmt: skip
+    hook = GoalFeedbackLQR(
+        state=state, model=LinearGP(A, B, []), feedback=policy.feedback,
+        replay_buffer=TensorDict(observation=obs, batch_size=[len(obs)]), task=task,
+    )  # fmt: skip
+    hook()
+    assert state.update["goal_states"] == near
+    assert policy.feedback.gain.requires_grad == (near >= 5)  # frozen without data there
+    if near < 5:
+        assert bool((policy.feedback.gain == 0).all())
+        return
+    Q, R = torch.diag(task.goal_state_cost).double(), torch.diag(task.goal_action_cost).double()
+    expected = lqr_gain(torch.eye(4, dtype=torch.float64) + A, B, Q, R, horizon=task.horizon)
+    torch.testing.assert_close(policy.feedback.gain, expected.float())
+    assert policy.feedback.gain.abs().max() > 1.0
+
+
+def test_goal_feedback_gain_is_left_alone_when_no_update_follows():
+    task = get_task("cartpole")
+    policy = RBFPolicy.for_task(task)
+    with torch.no_grad():
+        policy.feedback.gain.fill_(3.0)
+    state = RunState(random_episodes=1, episodes=1)  # the random episode: no update
+    hook = GoalFeedbackLQR(state=state, model=None, feedback=policy.feedback,
+                           replay_buffer=None, task=task)  # fmt: skip
+    hook()
+    assert bool((policy.feedback.gain == 3.0).all())

@@ -59,15 +59,17 @@ class GoalFeedback(nn.Module):
         >>> with torch.no_grad():
         ...     _ = fb.gain.copy_(torch.tensor([[0.0, 10.0]]))
         >>> x = torch.tensor([[0.3, math.pi + 0.1], [0.3, -math.pi + 0.1], [0.0, 0.0]])
-        >>> fb(x).squeeze(-1)  # the same error 0.1 twice (wrapped); far from the goal nothing
-        tensor([-0.9802, -0.9802, -0.0000])
+        >>> fb(x).squeeze(-1).detach().round(decimals=4)  # error 0.1 twice (wrapped), then far
+        tensor([-0.9802, -0.9802, 0.0000])
     """
 
     def __init__(
         self, goal: Tensor, gate_width: Tensor, action_dim: int, *, periodic: tuple[int, ...] = ()
     ) -> None:
         super().__init__()
-        goal = torch.as_tensor(goal, dtype=torch.get_default_dtype())
+        goal = torch.as_tensor(goal)
+        if not goal.is_floating_point():
+            goal = goal.to(torch.get_default_dtype())
         gate_width = torch.as_tensor(gate_width, dtype=goal.dtype)
         if goal.dim() != 1 or gate_width.shape != goal.shape:
             raise ValueError(

@@ -228,8 +228,9 @@ class GoalFeedbackLQR(TrainerHookBase):
     refines it with the rest of the policy). A linearisation far from every datum is the
     prior's and means nothing (on the cart-pole, gains of 3-72 N/rad against the true 30), so
     until the data hold ``min_states`` states where the feedback's gate is above 1/2 the gain
-    is zero and the policy is the RBF network alone. The count goes into the update's
-    ``goal_states`` column.
+    is zero and frozen for the update (Adam would otherwise move it at full step size on the
+    tiny gradients of trajectories that pass the goal's edge), and the policy is the RBF
+    network alone. The count goes into the update's ``goal_states`` column.
 
     Args:
         state: the :class:`RunState`.
@@ -277,6 +278,7 @@ class GoalFeedbackLQR(TrainerHookBase):
             gain = lqr_gain(A, B, Q, R, horizon=self.task.horizon)
         with torch.no_grad():
             self.feedback.gain.copy_(gain)
+        self.feedback.gain.requires_grad_(near >= self.min_states)
 
     def register(self, trainer: Trainer, name: str = "goal_feedback_lqr") -> None:
         trainer.register_op("pre_optim_steps", self)
