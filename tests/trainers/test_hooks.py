@@ -502,6 +502,16 @@ def test_goal_feedback_gain_is_the_models_lqr_once_the_data_reach_the_goal(near)
     expected = lqr_gain(torch.eye(4, dtype=torch.float64) + A, B, Q, R, horizon=task.horizon)
     torch.testing.assert_close(policy.feedback.gain, expected.float())
     assert policy.feedback.gain.abs().max() > 1.0
+    # a fall-back loads an older policy (an older gain); apply() puts this update's back
+    with torch.no_grad():
+        policy.feedback.gain.zero_()
+    hook.apply()
+    torch.testing.assert_close(policy.feedback.gain, expected.float())
+    resumed = GoalFeedbackLQR(state=state, model=None, feedback=RBFPolicy.for_task(task).feedback,
+                              replay_buffer=None, task=task)  # fmt: skip
+    resumed.load_state_dict(hook.state_dict())
+    resumed.apply()
+    torch.testing.assert_close(resumed.feedback.gain, expected.float())
 
 
 def test_goal_feedback_gain_is_left_alone_when_no_update_follows():

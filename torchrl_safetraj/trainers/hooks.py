@@ -232,6 +232,10 @@ class GoalFeedbackLQR(TrainerHookBase):
     tiny gradients of trajectories that pass the goal's edge), and the policy is the RBF
     network alone. The count goes into the update's ``goal_states`` column.
 
+    The gain belongs to the model, not to a policy: when :class:`UpdateGuard` falls back to
+    :class:`LastSafePolicy` (an older policy, with the gain of an older model), :meth:`apply`
+    puts this update's gain back. It is checkpointed, so a resumed update keeps it.
+
     Args:
         state: the :class:`RunState`.
         model: the dynamics model (``predict(observation, action)``), fitted before this runs.
@@ -259,6 +263,8 @@ class GoalFeedbackLQR(TrainerHookBase):
         self.replay_buffer = replay_buffer
         self.task = task
         self.min_states = min_states
+        self.gain: torch.Tensor | None = None  # this update's gain; None before the first
+        self.learned = False  # whether this update learns it (the model's gain is used)
 
     def __call__(self) -> None:
         if not self.state.updating:
@@ -276,12 +282,27 @@ class GoalFeedbackLQR(TrainerHookBase):
             Q = torch.diag(self.task.goal_state_cost).to(A)
             R = torch.diag(self.task.goal_action_cost).to(A)
             gain = lqr_gain(A, B, Q, R, horizon=self.task.horizon)
+        self.gain, self.learned = gain.to(self.feedback.gain), near >= self.min_states
+        self.apply()
+
+    def apply(self) -> None:
+        """Sets the policy's gain to this update's; it is learned only if the model's is used."""
+        if self.gain is None:
+            return
         with torch.no_grad():
-            self.feedback.gain.copy_(gain)
-        self.feedback.gain.requires_grad_(near >= self.min_states)
+            self.feedback.gain.copy_(self.gain)
+        self.feedback.gain.requires_grad_(self.learned)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"gain": self.gain, "learned": self.learned}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.gain, self.learned = state_dict["gain"], state_dict["learned"]
+        self.feedback.gain.requires_grad_(self.learned)  # the value is the policy's checkpoint
 
     def register(self, trainer: Trainer, name: str = "goal_feedback_lqr") -> None:
         trainer.register_op("pre_optim_steps", self)
+        trainer.register_module(name, self)
 
 
 class LastSafePolicy(TrainerHookBase):

@@ -408,20 +408,22 @@ class Run:
             on_start=self._on_update_start,
         )
         self.refit.register(trainer)
+        self.goal_feedback = None
         if exp.policy.feedback is not None:
-            GoalFeedbackLQR(
+            self.goal_feedback = GoalFeedbackLQR(
                 state=state,
                 model=exp.model,
                 feedback=exp.policy.feedback,
                 replay_buffer=exp.replay_buffer,
                 task=exp.task,
-            ).register(trainer)
+            )
+            self.goal_feedback.register(trainer)
         self.guard = UpdateGuard(
             stats,
             [p for group in exp.optimizer.param_groups for p in group["params"]],
             skip_patience=config.skip_patience,
             min_kept_fraction=config.min_kept_fraction,
-            fallback=self.safe_policy.restore,
+            fallback=self._fall_back,
         )
         self.guard.register(trainer)  # after the refit's start states, before post_optim hooks
         self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, guard=self.guard)
@@ -557,6 +559,13 @@ class Run:
         log_episode(self.logger, row, step=self.exp.state.episodes_done)
         if self.progress is not None:
             self.progress.episode(row)
+
+    def _fall_back(self) -> bool:
+        """:meth:`LastSafePolicy.restore`, keeping this update's goal feedback gain."""
+        restored = self.safe_policy.restore()
+        if restored and self.goal_feedback is not None:
+            self.goal_feedback.apply()
+        return restored
 
     def _on_update_start(self, fit_s: float) -> None:
         self.update.start()
