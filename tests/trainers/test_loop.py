@@ -180,6 +180,23 @@ def test_no_reward_width_schedule_by_default(tmp_path):
     assert session.exp.model_env.base_env.reward_width is None
 
 
+def test_the_fall_back_to_the_last_safe_policy_keeps_the_updates_goal_feedback_gain(tmp_path):
+    config = tiny_config(tmp_path)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    feedback = session.exp.policy.feedback
+    assert feedback is not None and session.goal_feedback is not None  # the cart-pole default
+    session.safe_policy.record({"phase": "policy", "violation": False})  # gain 0 kept
+    gain = torch.tensor([[-4.0, 30.0, -4.5, 5.0]])
+    session.goal_feedback.gain, session.goal_feedback.learned = gain, True
+    with torch.no_grad():
+        feedback.gain.copy_(gain)
+        session.exp.policy.weights.fill_(1.0)
+    assert session._fall_back()
+    assert bool((session.exp.policy.weights == 0).all())  # the safe policy's network...
+    torch.testing.assert_close(feedback.gain, gain)  # ...with the current model's gain
+    assert feedback.gain.requires_grad
+
+
 # -- a run never loses work ----------------------------------------------------------------
 def test_a_crash_in_the_first_update_keeps_the_random_episodes(tmp_path):
     config = tiny_config(tmp_path, episodes=1)
