@@ -52,7 +52,24 @@ def test_paper_defaults():
         1,
         10,
     )
-    assert (cfg.lr, cfg.clip_norm, cfg.wandb) == (0.01, 1.0, "offline")
+    assert (cfg.clip_norm, cfg.wandb) == (1.0, "offline")
+
+
+def test_the_cartpole_search_defaults_and_the_pandas():
+    cart = TrainConfig(task="cartpole").resolve()
+    assert (cart.num_paths, cart.fixed_samples, cart.policy_steps, cart.lr) == (
+        256,
+        True,
+        400,
+        0.03,
+    )
+    assert (cart.reward_width_start, cart.min_kept_fraction, cart.num_centers) == (1.0, 0.5, 100)
+    assert cart.goal_feedback
+    panda = TrainConfig(task="panda").resolve()
+    assert (panda.fixed_samples, panda.lr, panda.min_kept_fraction) == (False, 0.01, 0.0)
+    assert panda.reward_width_start is None and not panda.goal_feedback
+    # explicit values win; the task's width turns the wide start off
+    assert TrainConfig(task="cartpole", lr=0.01).resolve().lr == 0.01
 
 
 def test_the_panda_draws_a_pool_per_update_and_zero_turns_it_off():
@@ -94,7 +111,7 @@ def test_names_and_paths():
         ({"reward_width_steps": 1.5}, r"reward_width_steps must be a number in \[0, 1\], got 1.5"),
         (
             {"path_pool": 10},
-            r"path_pool must be 0 \(no pool\) or an integer >= num_paths \(30\), got 10",
+            r"path_pool must be 0 \(no pool\) or an integer >= num_paths \(256\), got 10",
         ),
         ({"path_pool": True}, r"path_pool must be 0 \(no pool\) or an integer >= num_paths"),
     ],

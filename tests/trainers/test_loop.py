@@ -173,8 +173,8 @@ def test_reward_width_schedule_runs_every_update_and_ends_at_the_tasks_width(tmp
     assert widths == [pytest.approx(0.625), None, None]
 
 
-def test_no_reward_width_schedule_by_default(tmp_path):
-    config = tiny_config(tmp_path)
+def test_a_start_at_the_tasks_width_is_no_reward_width_schedule(tmp_path):
+    config = tiny_config(tmp_path, reward_width_start=0.25)  # the cart-pole's width
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     assert session.reward_width is None
     assert session.exp.model_env.base_env.reward_width is None

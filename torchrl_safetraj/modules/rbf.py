@@ -200,7 +200,7 @@ class RBFPolicy(nn.Module):
             >>> from torchrl_safetraj.tasks import get_task
             >>> policy = RBFPolicy.for_task(get_task("cartpole"))
             >>> policy.centers.shape  # (U, N_c, F): sin/cos features of the angle
-            torch.Size([1, 50, 5])
+            torch.Size([1, 100, 5])
             >>> policy(torch.randn(3, 4)).abs().max().item()  # the cart-pole's still start
             0.0
             >>> RBFPolicy.for_task(get_task("panda"), num_centers=20).weights.std() > 0

@@ -304,7 +304,7 @@ def make_cartpole_task(**params: float) -> Task:
         operating_std=torch.tensor(OPERATING_STD),
         # spread centres need a shorter length-scale for the sharp control near upright, and
         # a still start the model does not reject (docs/notes/2026-12-cartpole-study.md)
-        policy_centers=50,
+        policy_centers=100,
         policy_lengthscale=0.5,
         policy_init_weight_std=0.0,
         # the hold: LQR feedback at the upright within about 0.4 rad and 3 rad/s of it

@@ -36,12 +36,20 @@ TASK_POLICY_FIELDS = {
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "cartpole": {
         "episodes": 8,
-        "num_paths": 30,
-        "policy_steps": 250,
+        # the search that finds the swing-up and the hold within 8 episodes (docs/train.md):
+        # 256 paths and start states drawn once per update, 400 Adam steps from lr 0.03 on a
+        # reward that starts 1 m wide, steps that keep under half the trajectories undone,
+        # and the model's LQR feedback at the upright
+        "num_paths": 256,
+        "fixed_samples": True,
+        "policy_steps": 400,
+        "lr": 0.03,
+        "reward_width_start": 1.0,
+        "min_kept_fraction": 0.5,
+        "goal_feedback": True,
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
-        "goal_feedback": True,
     },
     "panda": {
         "episodes": 25,
@@ -56,6 +64,10 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
+        "fixed_samples": False,
+        "lr": 0.01,
+        "reward_width_start": None,
+        "min_kept_fraction": 0.0,
         "goal_feedback": False,
     },
 }
@@ -68,7 +80,7 @@ class TrainConfig:
     Examples:
         >>> cfg = TrainConfig(task="cartpole", seed=3).resolve()
         >>> cfg.num_paths, cfg.horizon, cfg.run_name
-        (30, 50, 'cartpole-rejection-seed3')
+        (256, 50, 'cartpole-rejection-seed3')
         >>> TrainConfig(episodes=-1).resolve()
         Traceback (most recent call last):
         ...
@@ -86,11 +98,11 @@ class TrainConfig:
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
-    fixed_samples: bool = False  #: one draw of paths and x0 per episode, not per policy step.
+    fixed_samples: bool | None = None  #: one draw of paths and x0 per episode, not per policy step.
     path_pool: int | None = None  #: Q >= P functions drawn once per update, P per step; 0: no pool.
     max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
     skip_patience: int = 3  #: steps in a row all rejected that end an update (docs/train.md).
-    min_kept_fraction: float = 0.0  #: undo a policy step whose rollout keeps less than this share.
+    min_kept_fraction: float | None = None  #: undo a policy step keeping less than this share.
     # float32 for the Panda too: with the linear mean and the joint limits its 50-step gradients
     # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)
     dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
@@ -104,11 +116,11 @@ class TrainConfig:
     init_weight_std: float | None = None  #: std of the initial RBF weights; 0: zero action.
     goal_feedback: bool | None = None  #: add LQR feedback at the task's goal, gain from the model.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
-    lr: float = 0.01  #: Adam learning rate at the start of every episode's K steps.
+    lr: float | None = None  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
     gradient_decay: float = 1.0  #: lambda in (0, 1]: gradient through k imagined steps x lambda^k.
-    reward_width_start: float | None = None  #: imagined reward width at each update's start.
+    reward_width_start: float | None = None  #: reward width at each update's start (task's: off).
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- output ------------------------------------------------------------------------

@@ -430,7 +430,7 @@ class Run:
         self.update.register(trainer)
         self.lr_schedule.register(trainer)
         self.reward_width = None
-        if config.reward_width_start is not None:
+        if config.reward_width_start not in (None, exp.task.reward_width):
             self.reward_width = RewardWidthSchedule(
                 exp.model_env.base_env,
                 initial=config.reward_width_start,
