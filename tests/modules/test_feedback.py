@@ -39,6 +39,7 @@ def test_feedback_is_the_gated_linear_law_with_wrapped_angles():
     expected = -gate * float(fb.gain[0] @ e)
     out = fb(x)
     assert out.shape == (3, 1)
+    torch.testing.assert_close(fb.gate(x)[0, 0], torch.tensor(gate, dtype=D64))
     torch.testing.assert_close(
         out[:2, 0], torch.full((2,), expected, dtype=D64)
     )  # pi + 0.2 = -pi + 0.2

@@ -114,10 +114,17 @@ class GoalFeedback(nn.Module):
         e = observation - self.goal
         return torch.where(self.periodic, torch.remainder(e + math.pi, 2 * math.pi) - math.pi, e)
 
+    def gate(self, observation: Tensor) -> Tensor:
+        """``gamma(x)`` in ``(0, 1]``, shape ``(*batch, 1)``."""
+        return self._gate(self.error(observation))
+
+    def _gate(self, error: Tensor) -> Tensor:
+        return torch.exp(-0.5 * (error * self.inv_gate_width).pow(2).sum(-1, keepdim=True))
+
     def forward(self, observation: Tensor) -> Tensor:
         e = self.error(observation)
-        gate = torch.exp(-0.5 * (e * self.inv_gate_width).pow(2).sum(-1, keepdim=True))
-        return -gate * (e[..., None, :] * self.gain).sum(-1)  # (*batch, U); mixed dtypes promote
+        # (*batch, U); a float64 state and a float32 gain promote
+        return -self._gate(e) * (e[..., None, :] * self.gain).sum(-1)
 
 
 def linearise(model, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:

@@ -270,8 +270,7 @@ class GoalFeedbackLQR(TrainerHookBase):
         if not self.state.updating:
             return
         obs = self.replay_buffer[:]["observation"].to(self.feedback.goal)
-        error = self.feedback.error(obs)
-        near = int((error * self.feedback.inv_gate_width).pow(2).sum(-1).lt(2 * math.log(2)).sum())
+        near = int((self.feedback.gate(obs) > 0.5).sum())
         self.state.update["goal_states"] = near
         gain = torch.zeros_like(self.feedback.gain)
         if near >= self.min_states:
