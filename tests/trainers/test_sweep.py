@@ -236,7 +236,7 @@ def test_existing_or_foreign_run_folders(capsys, tmp_path):
     assert_one_line_error(
         capsys,
         [*argv, "--resume", "--num-paths", "4"],
-        "was trained with num_paths=30, got 4; resume a sweep with the options it started with",
+        "was trained with num_paths=256, got 4; resume a sweep with the options it started with",
     )
     assert [row["episode"] for row in existing.read_metrics()] == [-1]  # untouched
 
