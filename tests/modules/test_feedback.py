@@ -36,7 +36,7 @@ def test_feedback_is_the_gated_linear_law_with_wrapped_angles():
     )
     e = torch.tensor([0.1, 0.2, 0.3, -1.0], dtype=D64)
     gate = math.exp(-0.5 * ((0.2 / 0.4) ** 2 + (1.0 / 3.0) ** 2))
-    expected = -gate * float(fb.gain[0] @ e)
+    expected = -gate * float(fb.gain.detach()[0] @ e)
     out = fb(x)
     assert out.shape == (3, 1)
     torch.testing.assert_close(fb.gate(x)[0, 0], torch.tensor(gate, dtype=D64))
