@@ -30,6 +30,7 @@ from torchrl_safetraj.trainers.evaluate import evaluation_metrics, make_real_env
 from torchrl_safetraj.trainers.loop import Run, load_policy
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
+from torchrl_safetraj.transforms import GradientDecay
 
 TINY = dict(episodes=2, policy_steps=3, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20)
 EVAL_EPISODES = 4  # real rollouts per policy evaluation (20 in a real run)
@@ -195,6 +196,13 @@ def test_the_fall_back_to_the_last_safe_policy_keeps_the_updates_goal_feedback_g
     assert bool((session.exp.policy.weights == 0).all())  # the safe policy's network...
     torch.testing.assert_close(feedback.gain, gain)  # ...with the current model's gain
     assert feedback.gain.requires_grad
+
+
+@pytest.mark.parametrize(("decay", "present"), [(1.0, False), (0.85, True)])
+def test_gradient_decay_joins_the_imagined_env_only_below_one(tmp_path, decay, present):
+    config = tiny_config(tmp_path, gradient_decay=decay)
+    transforms = list(loop.build(config).model_env.transform)
+    assert any(isinstance(t, GradientDecay) and t.decay == decay for t in transforms) is present
 
 
 # -- a run never loses work ----------------------------------------------------------------

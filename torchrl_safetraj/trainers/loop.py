@@ -126,7 +126,8 @@ def build(config: TrainConfig) -> Experiment:
         ),
         Compose(
             SafetyRejection(task.violation),  # flags only: the loss masks, never resets
-            GradientDecay(config.gradient_decay),
+            # lambda = 1 would pass the gradient unchanged: no transform in the hot loop then
+            *([GradientDecay(config.gradient_decay)] if config.gradient_decay < 1 else []),
         ),
     )
     policy, actor = make_actor(config, task)
