@@ -159,6 +159,13 @@ def test_bad_feedback_arguments_are_named(args, kwargs, match):
         GoalFeedback(*args, **kwargs)
 
 
+@pytest.mark.parametrize("horizon", [0, 1.5, True])
+def test_lqr_horizon_below_one_is_refused(horizon):
+    eye = torch.eye(1, dtype=D64)
+    with pytest.raises(ValueError, match=r"lqr_gain: horizon must be an int >= 1"):
+        lqr_gain(eye, eye, eye, eye, horizon=horizon)
+
+
 def test_a_task_without_a_goal_is_refused():
     with pytest.raises(ValueError, match="task 'panda' has no goal_state"):
         GoalFeedback.for_task(get_task("panda"))

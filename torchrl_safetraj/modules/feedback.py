@@ -158,6 +158,9 @@ def lqr_gain(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, horizon: int) -> Ten
             positive definite.
         horizon: number of steps, ``>= 1``.
 
+    Raises:
+        ValueError: if ``horizon`` is not an int ``>= 1``.
+
     Examples:
         A double integrator (position, velocity; ``dt = 0.1``) is steered back to the origin:
 
@@ -166,8 +169,9 @@ def lqr_gain(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, *, horizon: int) -> Ten
         >>> bool(torch.linalg.eigvals(A - B @ K).abs().max() < 1)
         True
     """
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"lqr_gain: horizon must be an int >= 1, got {horizon!r}.")
     P = Q
-    K = torch.zeros(B.shape[1], A.shape[0], dtype=A.dtype, device=A.device)
     for _ in range(horizon):
         K = torch.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
         P = Q + A.T @ P @ (A - B @ K)

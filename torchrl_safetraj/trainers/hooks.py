@@ -241,7 +241,7 @@ class GoalFeedbackLQR(TrainerHookBase):
         model: the dynamics model (``predict(observation, action)``), fitted before this runs.
         feedback: the policy's :class:`~torchrl_safetraj.modules.feedback.GoalFeedback`.
         replay_buffer: all real transitions so far.
-        task: the task (goal, costs, horizon, action bounds).
+        task: the task (its LQR costs, horizon and action bounds).
 
     Keyword Args:
         min_states: data states inside the gate needed before the model's gain is used.
@@ -272,16 +272,16 @@ class GoalFeedbackLQR(TrainerHookBase):
         obs = self.replay_buffer[:]["observation"].to(self.feedback.goal)
         near = int((self.feedback.gate(obs) > 0.5).sum())
         self.state.update["goal_states"] = near
+        self.learned = near >= self.min_states
         gain = torch.zeros_like(self.feedback.gain)
-        if near >= self.min_states:
+        if self.learned:
             dtype = self.model.dtype
-            goal = self.task.goal_state.to(dtype)
             action = ((self.task.action_low + self.task.action_high) / 2).to(dtype)
-            A, B = linearise(self.model, goal, action)
+            A, B = linearise(self.model, self.feedback.goal.to(dtype), action)
             Q = torch.diag(self.task.goal_state_cost).to(A)
             R = torch.diag(self.task.goal_action_cost).to(A)
             gain = lqr_gain(A, B, Q, R, horizon=self.task.horizon)
-        self.gain, self.learned = gain.to(self.feedback.gain), near >= self.min_states
+        self.gain = gain.to(self.feedback.gain)
         self.apply()
 
     def apply(self) -> None:
