@@ -258,11 +258,26 @@ class PILCOLoss(LossModule):
             rewards = torch.where(before, 0.0, rewards)
         return rewards.sum(dim=(-2, -1))
 
+    def imagined_returns(
+        self, tensordict: TensorDictBase | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One imagined rollout from the start states of ``tensordict`` (as in ``forward``),
+        with no redraw: each trajectory's return ``R`` and whether the estimate keeps it.
+
+        With the env's paths and the start states fixed, two policies scored by this meet
+        the same functions and starts (common random numbers); run it under ``no_grad`` to
+        score without a graph.
+
+        Returns:
+            ``returns`` ``(P,)`` in the env's dtype and ``kept`` ``(P,)`` bool (all ``True``
+            outside mode ``"rejection"``).
+        """
+        rollout = self._rollout(self._start(tensordict))
+        return self._returns(rollout), self._kept(rollout)
+
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
-        start = self._start(tensordict)
         base = self._base_env
-        rollout = self._rollout(start)
-        kept = self._kept(rollout)
+        returns, kept = self.imagined_returns(tensordict)
         attempts = 0
         # rejection mode: one host sync per rollout, not per step
         while self.mode == "rejection" and attempts < self.max_resample_attempts:
@@ -272,9 +287,7 @@ class PILCOLoss(LossModule):
             # a reset redraws the paths itself, or picks other functions of a pool
             if not base.resample_on_reset and base.pool_size == base.num_paths:
                 base.resample()
-            rollout = self._rollout(self._start(None))
-            kept = self._kept(rollout)
-        returns = self._returns(rollout)
+            returns, kept = self.imagined_returns(None)
         dtype = returns.dtype
         num_kept = kept.sum()
         skipped = self.mode == "rejection" and not bool(kept.any())

@@ -39,7 +39,8 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # the search that finds the swing-up and the hold within 8 episodes (docs/train.md):
         # 256 paths and start states drawn once per update, 400 Adam steps from lr 0.03 on a
         # reward that starts 1 m wide, steps that keep under half the trajectories undone,
-        # and the model's LQR feedback at the upright
+        # the model's LQR feedback at the upright, and each update ending with the best
+        # policy it visited (scored every 20 steps)
         "num_paths": 256,
         "fixed_samples": True,
         "policy_steps": 400,
@@ -47,6 +48,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "reward_width_start": 1.0,
         "min_kept_fraction": 0.5,
         "goal_feedback": True,
+        "select_interval": 20,
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
@@ -69,6 +71,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "reward_width_start": None,
         "min_kept_fraction": 0.0,
         "goal_feedback": False,
+        "select_interval": 0,
     },
 }
 
@@ -116,6 +119,7 @@ class TrainConfig:
     init_weight_std: float | None = None  #: std of the initial RBF weights; 0: zero action.
     goal_feedback: bool | None = None  #: add LQR feedback at the task's goal, gain from the model.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
+    select_interval: int | None = None  #: score every N steps, end with the best policy; 0: off.
     lr: float | None = None  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
@@ -239,6 +243,15 @@ class TrainConfig:
         if not _is_number(self.min_kept_fraction) or not 0 <= self.min_kept_fraction < 1:
             raise ValueError(
                 f"min_kept_fraction must be a number in [0, 1), got {self.min_kept_fraction!r}."
+            )
+        if (
+            isinstance(self.select_interval, bool)
+            or not isinstance(self.select_interval, int)
+            or self.select_interval < 0
+        ):
+            raise ValueError(
+                "select_interval must be an integer >= 0 (policy steps between scores; 0: "
+                f"the update ends with its last policy), got {self.select_interval!r}."
             )
         for name in ("lr_decay", "gradient_decay"):
             value = getattr(self, name)

@@ -73,6 +73,7 @@ from torchrl_safetraj.trainers.metrics import UpdateStats
 from torchrl_safetraj.trainers.plots import plot_runs
 from torchrl_safetraj.trainers.progress import Progress
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
+from torchrl_safetraj.trainers.selection import BestImaginedPolicy
 from torchrl_safetraj.transforms.gradient import GradientDecay
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
@@ -427,6 +428,18 @@ class Run:
             fallback=self._fall_back,
         )
         self.guard.register(trainer)  # after the refit's start states, before post_optim hooks
+        self.selection = None
+        if config.select_interval:
+            self.selection = BestImaginedPolicy(
+                exp.loss,
+                exp.policy,
+                refit=self.refit,
+                stats=stats,
+                state=state,
+                interval=config.select_interval,
+                min_kept_fraction=config.min_kept_fraction,
+            )
+            self.selection.register(trainer)
         self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, guard=self.guard)
         self.update.register(trainer)
         self.lr_schedule.register(trainer)
@@ -485,6 +498,8 @@ class Run:
         components = Checkpoint.manifest(path)["components"]
         legacy = "trainer_module.update_progress" not in components
         older = legacy or "trainer_module.lr_scheduler" not in components
+        if self.selection is not None:  # a checkpoint of a safetraj before --select-interval
+            older = older or "trainer_module.best_imagined_policy" not in components
         self.trainer.load_from_file(path, strict="warn" if older else None)
         if legacy:  # written by an older safetraj: after an episode and its update, if any
             state = self.exp.state
@@ -524,6 +539,8 @@ class Run:
         self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
         self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
         exp.model_env.base_env.resample()
+        if self.selection is not None:
+            self.selection.rescore()
         if self.reward_width is not None:
             self.reward_width.reset(self.exp.state.next_episode)
             for _ in range(self.update.stats.steps):

@@ -42,6 +42,7 @@ METRIC_COLUMNS = (
     "policy_opt_s",
     "num_data",
     "goal_states",
+    "selected_step",
 )
 #: the columns that describe the policy update before the episode (NaN after none).
 UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]
