@@ -300,3 +300,24 @@ def test_keys(make_linear_gp, box_task):
     assert float(out["num_kept"]) == 2.0
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss.set_keys(action="u")
+
+
+def test_imagined_returns_score_one_rollout_without_redrawing(make_linear_gp, box_task):
+    gp = make_linear_gp([drift(0.0, 0.15, 0.0, -0.15), drift(0.0, 0.0, 0.0, 0.0)], dynamics=False)
+    env = make_env(gp, box_task, resample_on_reset=False)
+    loss = PILCOLoss(make_actor(), env, horizon=T)
+    x0 = start(torch.zeros(4, 2, dtype=F64))
+    with torch.no_grad():
+        returns, kept = loss.imagined_returns(x0)
+        draws = gp.draws
+        again, _ = loss.imagined_returns(x0)
+    assert kept.tolist() == [True, False, True, False]
+    assert gp.draws == draws  # the same paths: common random numbers
+    torch.testing.assert_close(again, returns)
+    out = loss(x0)  # the estimate averages the kept returns of the same rollout
+    torch.testing.assert_close(out["expected_return"], returns[kept].mean())
+    gp_all_out = make_linear_gp([drift(0.6, -0.6)], dynamics=False)
+    loss = PILCOLoss(make_actor(), make_env(gp_all_out, box_task), horizon=T)
+    draws = gp_all_out.draws
+    _, kept = loss.imagined_returns()
+    assert not kept.any() and gp_all_out.draws - draws == 1  # the reset's draw, no redraw

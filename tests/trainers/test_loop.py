@@ -198,6 +198,25 @@ def test_the_fall_back_to_the_last_safe_policy_keeps_the_updates_goal_feedback_g
     assert feedback.gain.requires_grad
 
 
+def test_each_update_hands_its_best_scored_policy_to_the_next_episode(tmp_path):
+    config = tiny_config(tmp_path, episodes=1, policy_steps=4, select_interval=1)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    selection, scores = session.selection, []
+    # registered after the selection's own hooks: the start's score, then each step's
+    def start_score():
+        if session.exp.state.updating:  # not after the last episode
+            scores.append(selection.best_score)
+
+    session.trainer.register_op("pre_optim_steps", start_score)
+    session.trainer.register_op("post_optim", lambda: scores.append(selection.score()[0]))
+    rows = session.train()
+    assert len(scores) == 5 and all(math.isfinite(s) for s in scores)
+    assert rows[1]["selected_step"] == max(range(5), key=scores.__getitem__)
+    state = session.exp.policy.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in selection.best.items())
+    assert selection.best_score == max(scores)
+
+
 @pytest.mark.parametrize(("decay", "present"), [(1.0, False), (0.85, True)])
 def test_gradient_decay_joins_the_imagined_env_only_below_one(tmp_path, decay, present):
     config = tiny_config(tmp_path, gradient_decay=decay)
