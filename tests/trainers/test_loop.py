@@ -202,6 +202,7 @@ def test_each_update_hands_its_best_scored_policy_to_the_next_episode(tmp_path):
     config = tiny_config(tmp_path, episodes=1, policy_steps=4, select_interval=1)
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     selection, scores = session.selection, []
+
     # registered after the selection's own hooks: the start's score, then each step's
     def start_score():
         if session.exp.state.updating:  # not after the last episode
