@@ -1,11 +1,10 @@
 """The policy an update hands to the real system: the best one it visited, not the last.
 
-A policy update is a local search on a non-convex objective, and the last step is not its
-best: on the cart-pole (seed 3 of docs/train.md's defaults table before this rule) an update
-that started from a swinging policy with an imagined return of about 15 ended, after a run of
-large gradients, at a still policy scoring 2.5, which then stood still on the real system for
-the rest of the run. :class:`BestImaginedPolicy` scores the parameters before the first step
-and every few steps on the update's own imagined sample, and loads the best at the end.
+A policy update is a local search on a non-convex objective, and its last step need not be
+its best: on the cart-pole an update once went from a swinging policy scoring 15 to a still one
+scoring 2.5, and the run stood still from there (docs/notes/2026-12-20-best-imagined-policy.md).
+:class:`BestImaginedPolicy` scores the parameters before the first step and every few steps on
+the update's own imagined sample, and loads the best at the end.
 """
 
 from __future__ import annotations
