@@ -60,6 +60,11 @@ from torchrl_safetraj.trainers.evaluate import episode_metrics
 from torchrl_safetraj.trainers.metrics import UPDATE_COLUMNS, UpdateStats
 
 
+def state_copy(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A copy of ``module.state_dict()`` that later steps cannot change."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
 class RunState(TrainerHookBase):
     """Counters of the run, checkpointed with the Trainer.
 
@@ -323,7 +328,7 @@ class LastSafePolicy(TrainerHookBase):
     def record(self, row: dict) -> None:
         """Keeps the policy's parameters if ``row`` (a metrics row) is a safe learned episode."""
         if row["phase"] == "policy" and not row["violation"]:
-            self.saved = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.saved = state_copy(self.policy)
 
     def restore(self) -> bool:
         """Loads the kept parameters into the policy; ``False`` if there are none yet."""
@@ -679,6 +684,7 @@ class PolicyEvaluation(TrainerHookBase):
 
 __all__ = [
     "EpisodeLog",
+    "GoalFeedbackLQR",
     "LastSafePolicy",
     "ModelRefit",
     "PolicyEvaluation",
@@ -689,4 +695,5 @@ __all__ = [
     "WarmupPolicy",
     "make_lr_schedule",
     "restart_lr_schedule",
+    "state_copy",
 ]

@@ -16,7 +16,7 @@ import torch
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_safetraj.objectives.pilco import PILCOLoss
-from torchrl_safetraj.trainers.hooks import ModelRefit, RunState
+from torchrl_safetraj.trainers.hooks import ModelRefit, RunState, state_copy
 from torchrl_safetraj.trainers.metrics import UpdateStats
 
 
@@ -107,7 +107,7 @@ class BestImaginedPolicy(TrainerHookBase):
         qualifies = kept_fraction > 0 and kept_fraction >= self.min_kept_fraction
         if qualifies and value > self.best_score:
             self.best_score, self.best_step = value, step
-            self.best = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.best = state_copy(self.policy)
 
     def start(self) -> None:
         """``pre_optim_steps`` (after the refit and the goal feedback): forgets the last
@@ -136,7 +136,7 @@ class BestImaginedPolicy(TrainerHookBase):
         as it is."""
         if self.best is None:
             return
-        current = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+        current = state_copy(self.policy)
         self.policy.load_state_dict(self.best)
         value, _ = self.score()
         self.policy.load_state_dict(current)
