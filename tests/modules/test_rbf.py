@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -52,6 +53,37 @@ def test_matches_loop_reference_with_features():
     assert policy.centers.shape == (2, 5, 4)
     obs = torch.randn(4, 3, dtype=F64)
     torch.testing.assert_close(policy(obs), reference(policy, obs))
+
+
+def test_float32_actions_match_float64_over_a_swing_up_and_a_kernel_never_exceeds_one():
+    """The exponent is expanded as phi . c - |phi|^2 / 2 - |c|^2 / 2 (in units of l), whose
+    float32 rounding grows with |phi / l|^2: over the cart-pole's swing-up states (|x| <= 0.5,
+    |x_dot| <= 3, |theta_dot| <= 15) at a length-scale of 0.3 the forces stay within 1e-4 N of
+    float64 (2.8e-5 measured); at its centre a kernel is within 1e-4 of 1 (1.5e-5 measured at
+    theta_dot = 15), never above (the clamp)."""
+    torch.manual_seed(0)
+    policy = RBFPolicy.for_task(get_task("cartpole"), init_lengthscale=0.3, init_weight_std=1.0)
+    obs = (2 * torch.rand(2000, 4) - 1) * torch.tensor([0.5, 3.5, 3.0, 15.0])
+    reference_policy = copy.deepcopy(policy).double()
+    gap = (policy(obs).double() - reference_policy(obs.double())).abs().max()
+    assert gap < 1e-4
+    single = RBFPolicy(4, 1, num_centers=1, low=-10.0, high=10.0, init_lengthscale=0.3)
+    peak = single.action_scale * saturate(torch.tensor(1.0))  # one centre, kernel 1
+    with torch.no_grad():
+        single.weights.fill_(1.0)
+        for row in obs[:100]:
+            single.centers.copy_(row.view(1, 1, 4))
+            action = single(row[None])
+            assert action.item() <= peak.item()
+            torch.testing.assert_close(action, peak.view(1, 1), rtol=1e-4, atol=0.0)
+
+
+def test_a_float64_state_promotes_a_float32_policy():
+    policy = make_policy().float()
+    obs = torch.randn(4, 3, dtype=F64)
+    action = policy(obs)
+    assert action.dtype == F64
+    torch.testing.assert_close(action, copy.deepcopy(policy).double()(obs))
 
 
 def test_batch_shapes_and_bounds():

@@ -242,9 +242,20 @@ class RBFPolicy(nn.Module):
                 f"{tuple(observation.shape)}."
             )
         phi = observation if self.features is None else self.features(observation)
-        # (*batch, 1, 1, F) - (U, N_c, F) -> (*batch, U, N_c, F)
-        scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
-        kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))
+        # -|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2: two GEMMs
+        # over all U networks and no (*batch, U, N_c, F) tensor of differences, 1.6x faster
+        # forward and backward at 256 rows and 100 centres (benchmarks/policy.py). Its rounding
+        # is about eps |phi / l|^2 (a relative 1.5e-5 of a float32 kernel at theta_dot = 15,
+        # l = 0.3), and it is clamped at 0, which rounding can exceed.
+        dtype = torch.promote_types(phi.dtype, self.centers.dtype)  # as broadcasting would
+        phi, centers = phi.to(dtype), self.centers.to(dtype)
+        inv_sq = self.lengthscale.to(dtype).pow(-2)  # (U, F)
+        scaled_centers = centers * inv_sq.unsqueeze(-2)  # (U, N_c, F)
+        cross = phi @ scaled_centers.flatten(0, 1).T  # (*batch, U N_c)
+        half_sq = 0.5 * (phi * phi) @ inv_sq.T  # (*batch, U)
+        exponent = cross.unflatten(-1, centers.shape[:2]) - half_sq.unsqueeze(-1)
+        exponent = exponent - 0.5 * (scaled_centers * centers).sum(-1)
+        kernel = torch.exp(exponent.clamp_max(0.0))  # (*batch, U, N_c)
         z = (kernel * self.weights).sum(-1) * self.fan_in_scale
         if self.feedback is not None:
             z = z + self.feedback(observation) / (_SATURATION_SLOPE * self.action_scale)
