@@ -1,10 +1,9 @@
-"""The RBF policy's kernel sum (Eq. 9) as one GEMM against the pairwise differences.
+"""The RBF policy's kernels (Eq. 9) from GEMMs against the pairwise differences.
 
-``RBFPolicy`` evaluates ``-|phi - c|^2 / (2 l^2)`` as ``a . c - |c|^2 / 2 - |a|^2 / 2`` on the
-scaled features ``a = phi / l`` and centres ``c / l``: one GEMM, and no tensor of the
-``(B, U, N_c, F)`` differences that the textbook form builds (the baseline here, a subclass
-overriding only that expression, loaded with the same parameters). Both are differentiated by
-autograd.
+``RBFPolicy.kernels`` forms ``-|phi - c|^2 / (2 l^2)`` as ``phi . (c / l^2) - |phi / l|^2 / 2 -
+|c / l|^2 / 2``: two GEMMs, and no tensor of the ``(B, U, N_c, F)`` differences that the
+textbook form builds (the baseline here, a subclass overriding only ``kernels``, loaded with the
+same parameters). Both are differentiated by autograd.
 
 Sizes:
 
@@ -38,7 +37,6 @@ from torchrl_safetraj import (
     RBFPolicy,
     SafetyRejection,
 )
-from torchrl_safetraj.modules.rbf import _SATURATION_SLOPE, saturate
 from torchrl_safetraj.tasks import get_task
 
 NUM_DATA, NUM_PATHS = 400, 256
@@ -46,19 +44,11 @@ NETWORK_SIZES = {"cartpole": 256, "panda": 20}  # task -> rows B (the default nu
 
 
 class DifferenceRBFPolicy(RBFPolicy):
-    """The baseline: the same policy with the kernel's exponent from the differences."""
+    """The baseline: the same policy with the kernels from the differences."""
 
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        phi = observation if self.features is None else self.features(observation)
+    def kernels(self, phi: torch.Tensor) -> torch.Tensor:
         scaled = (phi[..., None, None, :] - self.centers) / self.lengthscale[:, None, :]
-        kernel = torch.exp(-0.5 * scaled.pow(2).sum(-1))  # (*batch, U, N_c)
-        z = (kernel * self.weights).sum(-1) * self.fan_in_scale
-        if self.feedback is not None:
-            z = z + self.feedback(observation) / (_SATURATION_SLOPE * self.action_scale)
-        action = self.action_loc + self.action_scale * saturate(z)
-        if self.action_limits is None:
-            return action
-        return torch.clamp(action, *self.action_limits(observation))
+        return torch.exp(-0.5 * scaled.pow(2).sum(-1))  # (*batch, U, N_c)
 
 
 def pair(task_name: str) -> tuple[RBFPolicy, RBFPolicy]:

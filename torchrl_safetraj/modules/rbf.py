@@ -235,19 +235,28 @@ class RBFPolicy(nn.Module):
         """Positive per-dimension length-scales, ``softplus(raw_lengthscale)``, ``(U, F)``."""
         return softplus(self.raw_lengthscale)
 
-    def forward(self, observation: Tensor) -> Tensor:
-        if observation.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"RBFPolicy: observation must have shape (*batch, {self.obs_dim}), got "
-                f"{tuple(observation.shape)}."
-            )
-        phi = observation if self.features is None else self.features(observation)
-        # -|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2: two GEMMs
-        # over all U networks and no (*batch, U, N_c, F) tensor of differences, 1.6x faster
-        # forward and backward at 256 rows and 100 centres (benchmarks/policy.py). Its rounding
-        # is about eps |phi / l|^2 (a relative 1.5e-5 of a float32 kernel at theta_dot = 15,
-        # l = 0.3), and it is clamped at 0, which rounding can exceed.
-        dtype = torch.promote_types(phi.dtype, self.centers.dtype)  # as broadcasting would
+    def kernels(self, phi: Tensor) -> Tensor:
+        """``k(phi, c_i) = exp(-|phi - c_i|^2 / (2 l^2))`` of every centre, ``(*batch, U, N_c)``.
+
+        ``-|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2``: two
+        GEMMs over all ``U`` networks and no ``(*batch, U, N_c, F)`` tensor of differences,
+        1.6x faster forward and backward at 256 rows and 100 centres (``benchmarks/policy.py``).
+        Its rounding is about ``eps |phi / l|^2`` (a relative 1.5e-5 of a float32 kernel at
+        ``theta_dot = 15``, ``l = 0.3``); the exponent is clamped at 0, which rounding can
+        exceed. A float64 ``phi`` promotes a float32 policy, as broadcasting would.
+
+        Args:
+            phi: features, ``(*batch, F)``.
+
+        Examples:
+            >>> policy = RBFPolicy(2, 1, num_centers=3, low=-1.0, high=1.0)
+            >>> k = policy.kernels(policy.centers[0, :2].detach())  # rows at centres 0 and 1
+            >>> k.shape
+            torch.Size([2, 1, 3])
+            >>> round(k[0, 0, 0].item(), 5), round(k[1, 0, 1].item(), 5)
+            (1.0, 1.0)
+        """
+        dtype = torch.promote_types(phi.dtype, self.centers.dtype)
         phi, centers = phi.to(dtype), self.centers.to(dtype)
         inv_sq = self.lengthscale.to(dtype).pow(-2)  # (U, F)
         scaled_centers = centers * inv_sq.unsqueeze(-2)  # (U, N_c, F)
@@ -255,8 +264,16 @@ class RBFPolicy(nn.Module):
         half_sq = 0.5 * (phi * phi) @ inv_sq.T  # (*batch, U)
         exponent = cross.unflatten(-1, centers.shape[:2]) - half_sq.unsqueeze(-1)
         exponent = exponent - 0.5 * (scaled_centers * centers).sum(-1)
-        kernel = torch.exp(exponent.clamp_max(0.0))  # (*batch, U, N_c)
-        z = (kernel * self.weights).sum(-1) * self.fan_in_scale
+        return torch.exp(exponent.clamp_max(0.0))
+
+    def forward(self, observation: Tensor) -> Tensor:
+        if observation.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"RBFPolicy: observation must have shape (*batch, {self.obs_dim}), got "
+                f"{tuple(observation.shape)}."
+            )
+        phi = observation if self.features is None else self.features(observation)
+        z = (self.kernels(phi) * self.weights).sum(-1) * self.fan_in_scale
         if self.feedback is not None:
             z = z + self.feedback(observation) / (_SATURATION_SLOPE * self.action_scale)
         action = self.action_loc + self.action_scale * saturate(z)
