@@ -24,22 +24,12 @@ Run: ``OMP_NUM_THREADS=1 python benchmarks/policy.py`` (under a minute).
 from __future__ import annotations
 
 import torch
-from pathwise import T, _timed, cartpole_data
-from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
-from torchrl.envs import TransformedEnv
+from pathwise import _timed, cartpole_data
+from selection import NUM_DATA, NUM_PATHS, cartpole_loss
 
-from torchrl_safetraj import (
-    GPDynamics,
-    GPWorldModel,
-    PathwiseModelEnv,
-    PILCOLoss,
-    RBFPolicy,
-    SafetyRejection,
-)
+from torchrl_safetraj import GPDynamics, RBFPolicy
 from torchrl_safetraj.tasks import get_task
 
-NUM_DATA, NUM_PATHS = 400, 256
 NETWORK_SIZES = {"cartpole": 256, "panda": 20}  # task -> rows B (the default number of paths)
 
 
@@ -86,18 +76,7 @@ def network_times(task_name: str, rows: int) -> tuple[float, float, float]:
 
 def policy_step_time(policy: RBFPolicy, gp: GPDynamics) -> float:
     """Seconds per ``PILCOLoss`` forward and backward with ``policy`` (cart-pole defaults)."""
-    task = get_task("cartpole")
-    base = PathwiseModelEnv(
-        GPWorldModel(gp, dtype=torch.float32),
-        task=task,
-        num_paths=NUM_PATHS,
-        resample_on_reset=False,
-    )
-    env = TransformedEnv(base, SafetyRejection(task.violation))
-    actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
-    loss = PILCOLoss(actor, env, horizon=T)
-    x0 = task.initial_distribution(dtype=torch.float32).sample((NUM_PATHS,))
-    start = TensorDict(observation=x0, batch_size=[NUM_PATHS])
+    loss, start = cartpole_loss(policy, gp)
 
     def step():
         policy.zero_grad()

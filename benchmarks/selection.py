@@ -36,14 +36,10 @@ from torchrl_safetraj.tasks import get_task
 NUM_DATA, NUM_PATHS, INTERVAL = 400, 256, 20
 
 
-def main() -> None:
-    torch.set_flush_denormal(True)
-    print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads; D=4 U=1 T={T} "
-        f"N={NUM_DATA} P={NUM_PATHS} float32"
-    )
+def cartpole_loss(policy: RBFPolicy, gp: GPDynamics) -> tuple[PILCOLoss, TensorDict]:
+    """The cart-pole defaults' ``PILCOLoss`` (rejection, P paths drawn once) around ``policy``,
+    and ``P`` start states from ``p(x0)``: what one policy step evaluates."""
     task = get_task("cartpole")
-    gp = GPDynamics(4, 1).fit(cartpole_data(NUM_DATA))
     base = PathwiseModelEnv(
         GPWorldModel(gp, dtype=torch.float32),
         task=task,
@@ -51,12 +47,21 @@ def main() -> None:
         resample_on_reset=False,
     )
     env = TransformedEnv(base, SafetyRejection(task.violation))
-    torch.manual_seed(0)
-    policy = RBFPolicy.for_task(task).to(torch.float32)
     actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
-    loss = PILCOLoss(actor, env, horizon=T)
     x0 = task.initial_distribution(dtype=torch.float32).sample((NUM_PATHS,))
-    start = TensorDict(observation=x0, batch_size=[NUM_PATHS])
+    return PILCOLoss(actor, env, horizon=T), TensorDict(observation=x0, batch_size=[NUM_PATHS])
+
+
+def main() -> None:
+    torch.set_flush_denormal(True)
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; D=4 U=1 T={T} "
+        f"N={NUM_DATA} P={NUM_PATHS} float32"
+    )
+    gp = GPDynamics(4, 1).fit(cartpole_data(NUM_DATA))
+    torch.manual_seed(0)
+    policy = RBFPolicy.for_task(get_task("cartpole")).to(torch.float32)
+    loss, start = cartpole_loss(policy, gp)
 
     def step():
         policy.zero_grad()
