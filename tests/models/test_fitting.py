@@ -107,13 +107,17 @@ def _stage_sizes(monkeypatch):
     return sizes
 
 
-def test_a_fit_from_scratch_uses_a_subset_then_all_data_and_a_refit_only_all(monkeypatch):
+def test_a_fit_from_scratch_uses_a_subset_then_all_data_and_a_warm_refit_only_all(monkeypatch):
     data = toy_transitions(120, seed=5)
     sizes = _stage_sizes(monkeypatch)
     torch.manual_seed(0)
     gp = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=4).fit(data[:100])
     assert sizes == [(50, 30), (100, 4)]
     sizes.clear()
+    gp.fit(data)
+    assert sizes == [(120, 4), (50, 30), (120, 4)]  # the warm start, then the default start
+    sizes.clear()
+    gp.restart = False
     gp.fit(data)
     assert sizes == [(120, 4)]
 

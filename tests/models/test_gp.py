@@ -211,3 +211,73 @@ def test_refit_with_lengthscales_at_their_floor():
     assert torch.isclose(gp._normalised_lengthscale().min(), torch.tensor(0.1).double())
     gp.fit(data)  # raised "out of bounds of its current constraints" before
     assert (gp._normalised_lengthscale() >= 0.1).all()
+
+
+def _sine_or_noise_transitions(n: int, seed: int, *, pure_noise: bool) -> TensorDict:
+    """Output 0 is linear in the action; output 1 is ``0.3 sin(2 x_0)``, or noise of the
+    same size; observation noise std 0.01 on both."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, 2, generator=g, dtype=torch.float64) * 6 - 3
+    act = torch.rand(n, 1, generator=g, dtype=torch.float64) * 2 - 1
+    if pure_noise:
+        second = 0.3 * torch.randn(n, generator=g, dtype=torch.float64)
+    else:
+        second = 0.3 * torch.sin(2 * obs[:, 0])
+    delta = torch.stack([0.1 * act[:, 0], second], -1)
+    delta = delta + 0.01 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    return TensorDict(
+        {"observation": obs, "action": act, ("next", "observation"): obs + delta}, [n]
+    )
+
+
+@pytest.mark.parametrize("num_inducing", [None, 60])
+def test_refit_leaves_a_local_optimum_of_the_warm_start(num_inducing):
+    """Warm-started from a fit on noise, L-BFGS stays in a local optimum for output 1 (the
+    exact GP: short length-scales on every input; the sparse GP: all noise); the restart
+    finds the sine and its noise."""
+    torch.manual_seed(0)
+    noise, clean = (
+        _sine_or_noise_transitions(100, 1, pure_noise=True),
+        _sine_or_noise_transitions(200, 2, pure_noise=False),
+    )
+    fits = {}
+    for restart in (False, True):
+        gp = GPDynamics(2, 1, restart=restart, num_inducing=num_inducing)
+        fits[restart] = gp.fit(noise).fit(clean)
+    test = _sine_or_noise_transitions(200, 3, pure_noise=False)
+    obs, act = test["observation"], test["action"]
+    true = test["next", "observation"] - obs
+    error = {r: (gp.predict(obs, act)[0] - true).pow(2).mean(0).sqrt() for r, gp in fits.items()}
+    restarted = fits[True]
+    assert restarted.lengthscale[1, 1:].min() > 10.0  # only x_0 matters to the sine
+    assert error[True][1] < 0.015 < 2 * 0.015 < error[False][1], error
+    assert error[True][0] < 0.015, error
+    assert 0.5e-4 < restarted.noise[1] < 2e-4, restarted.noise  # the true variance is 1e-4
+
+
+def test_refit_keeps_the_better_start_of_every_output():
+    """Each output's loss after a restarted refit is the lower of the two starts' losses."""
+    torch.manual_seed(0)
+    noise = _sine_or_noise_transitions(100, 1, pure_noise=True)
+    clean = _sine_or_noise_transitions(200, 2, pure_noise=False)
+    losses = {}
+    for name, gp in {
+        "warm": GPDynamics(2, 1, restart=False).fit(noise),
+        "both": GPDynamics(2, 1).fit(noise),
+        "cold": GPDynamics(2, 1),
+    }.items():
+        gp.fit(clean)
+        x = (gp.train_inputs - gp.input_mean) / gp.input_std
+        y = ((gp.train_targets - gp.target_mean) / gp.target_std).T
+        raw = torch.cat(
+            [
+                gp.covar_module.base_kernel.raw_lengthscale.detach().squeeze(-2),
+                gp.covar_module.raw_outputscale.detach().unsqueeze(-1),
+                gp.likelihood.noise_covar.raw_noise.detach(),
+            ],
+            dim=-1,
+        )
+        losses[name] = gp._output_losses(x, y, raw, None)
+    best = torch.minimum(losses["warm"], losses["cold"])
+    assert torch.allclose(losses["both"], best, atol=1e-6), losses
+    assert (losses["warm"] - losses["cold"]).abs().max() > 0.1  # the starts differ

@@ -71,6 +71,8 @@ class GPDynamics(nn.Module):
             subset stage of a fit from scratch, or alone in a warm-started refit (which thus
             costs about ``refine_iter`` evaluations of the full likelihood).
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
+        restart: a refit also starts from the default hyper-parameters (see :meth:`fit`);
+            ``False``: only if the warm start diverges, at half the cost.
         fit_tolerance: L-BFGS stops when the loss (per datum, summed over outputs) changes by
             less than this.
         dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
@@ -109,6 +111,7 @@ class GPDynamics(nn.Module):
         refine_iter: int = 10,
         fit_subset_size: int = 300,
         fit_tolerance: float = 1e-6,
+        restart: bool = True,
         dtype: torch.dtype = torch.float64,
     ):
         super().__init__()
@@ -141,6 +144,7 @@ class GPDynamics(nn.Module):
         self.refine_iter = refine_iter
         self.fit_subset_size = fit_subset_size
         self.fit_tolerance = fit_tolerance
+        self.restart = restart
         self.noise_floor = noise_floor
         self.min_lengthscale = min_lengthscale
         self.center_targets = center_targets
@@ -209,10 +213,14 @@ class GPDynamics(nn.Module):
         ``fit_subset_size`` transitions, then ``refine_iter`` on all of them (``max_iter`` on
         all of them if there are no more than ``fit_subset_size``). A refit warm-starts from the
         previous hyper-parameters (mapped to the new data's standardisation) and, beyond
-        ``fit_subset_size`` transitions, runs the ``refine_iter`` iterations alone, so calling
-        it once per episode is cheap; the default start is tried only if the warm start
-        diverges. With ``mean="linear"`` the linear mean is fitted first, in closed form, and
-        the GPs on its residuals.
+        ``fit_subset_size`` transitions, runs the ``refine_iter`` iterations alone. A refit
+        also fits from the default start (with ``restart``; else only if the warm start
+        diverges), and each output keeps the hyper-parameters of
+        whichever start reached its lower loss on all the data: a warm start from a fit on
+        few transitions can stay where an output is all noise (on the cart-pole the cart's
+        acceleration kept a noise variance of 0.12 against 4e-5, 3.2 nats per datum worse, and
+        its paths left out the pole's pull on the cart). With ``mean="linear"`` the linear
+        mean is fitted first, in closed form, and the GPs on its residuals.
 
         Args:
             data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
@@ -233,15 +241,19 @@ class GPDynamics(nn.Module):
         stats = _standardisation(inputs, residuals, center_targets=self.center_targets)
         x = (inputs - stats[0]) / stats[1]
         y = ((residuals - stats[2]) / stats[3]).T.contiguous()  # (D, N)
+        candidates = []
         for covar, likelihood, inducing, warm in self._starting_points(inputs, *stats):
             raw, inducing, loss = self._optimise(x, y, _raw(covar, likelihood), inducing, warm)
             if torch.isfinite(loss):
-                break
-        else:
+                candidates.append((raw, inducing))
+                if not self.restart:
+                    break
+        if not candidates:
             raise RuntimeError(
                 f"GP hyper-parameter optimisation diverged (loss {loss.item()}) from every "
                 "starting point; the model was left unchanged. Check the data for outliers."
             )
+        raw, inducing = self._best_per_output(x, y, candidates)
         with torch.no_grad():
             if inducing is not None:
                 self.inducing_points.copy_(inducing)
@@ -417,7 +429,7 @@ class GPDynamics(nn.Module):
         return covar, likelihood
 
     def _starting_points(self, inputs, x_mean, x_std, y_mean, y_std):
-        """The warm start (after a first fit), then the default start, for L-BFGS."""
+        """The warm start (after a first fit) and the default start, for L-BFGS."""
         if self.num_data > 0:
             yield *self._warm_start(x_mean, x_std, y_mean, y_std), True
         covar, likelihood = self._initial_hyperparameters()
@@ -455,6 +467,33 @@ class GPDynamics(nn.Module):
             if not torch.isfinite(loss):
                 break
         return raw, inducing, loss
+
+    def _best_per_output(self, x, y, candidates):
+        """``(raw, inducing)`` taking each output's hyper-parameters (and inducing inputs)
+        from the candidate with the lowest loss on that output (the outputs are independent)."""
+        raw, inducing = candidates[0]
+        if len(candidates) == 1:
+            return raw, inducing
+        losses = torch.stack([self._output_losses(x, y, *c) for c in candidates])  # (C, D)
+        best = losses.argmin(0)
+        raw = torch.stack([candidates[c][0][d] for d, c in enumerate(best.tolist())])
+        if inducing is not None:
+            inducing = torch.stack([candidates[c][1][d] for d, c in enumerate(best.tolist())])
+        return raw, inducing
+
+    def _output_losses(self, x, y, raw, inducing) -> Tensor:
+        """The loss of every output on all data, ``(D,)`` (``+inf`` where it fails)."""
+        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+        losses = []
+        for d in range(y.shape[0]):
+            if inducing is None:
+                loss, _ = exact_objective(x, y[d : d + 1], **floors)(raw[d : d + 1])
+            else:
+                jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
+                objective = sparse_objective(x, y[d : d + 1], jitter=jitter, **floors)
+                loss, *_ = objective(raw[d : d + 1], inducing[d : d + 1])
+            losses.append(loss)
+        return torch.stack(losses)
 
     def _warm_start(self, x_mean, x_std, y_mean, y_std):
         """Copies of the hyper-parameter modules, re-expressed in the new standardisation."""

@@ -52,6 +52,7 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
+        "gp_restart": True,
     },
     "panda": {
         "episodes": 25,
@@ -66,6 +67,8 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
+        # a second start doubles a refit, about 40 s at N = 1250 with 14 outputs
+        "gp_restart": False,
         "fixed_samples": False,
         "lr": 0.01,
         "reward_width_start": None,
@@ -113,6 +116,7 @@ class TrainConfig:
     gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit, warm-started.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
     gp_min_lengthscale: float | None = None  #: GP only: length-scale floor (standardised units).
+    gp_restart: bool | None = None  #: GP only: refits start also from the default; best per output.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
     policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.

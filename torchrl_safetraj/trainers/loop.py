@@ -191,6 +191,7 @@ def make_world_model(
         num_inducing=config.num_inducing,
         min_lengthscale=config.gp_min_lengthscale,
         mean=config.gp_mean,
+        restart=config.gp_restart,
         max_iter=config.gp_max_iter,
     )
     return gp, GPWorldModel(gp, num_features=config.num_features, dtype=dtype)
