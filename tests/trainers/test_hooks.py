@@ -314,13 +314,19 @@ def test_guard_ends_the_update_after_patience_skipped_steps_in_a_row():
 
 def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
     policy = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        policy.weight.fill_(-2.0)
     memory = LastSafePolicy(policy)
-    assert not memory.restore()  # nothing safe yet
     with torch.no_grad():
         policy.weight.fill_(1.0)
     memory.record({"phase": "random", "violation": 0.0})  # random actions: not this policy
     memory.record({"phase": "policy", "violation": 1.0})  # broke the constraint
-    assert memory.saved is None
+    with torch.no_grad():
+        policy.weight.fill_(3.0)
+    # nothing learned was safe yet: the policy as it was built
+    assert memory.restore() and torch.equal(policy.weight, torch.full((1, 2), -2.0))
+    with torch.no_grad():
+        policy.weight.fill_(1.0)
     memory.record({"phase": "policy", "violation": 0.0})
     with torch.no_grad():
         policy.weight.fill_(5.0)
@@ -328,6 +334,8 @@ def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
     copy = LastSafePolicy(torch.nn.Linear(2, 1))
     copy.load_state_dict(memory.state_dict())
     assert copy.restore() and torch.equal(copy.policy.weight, torch.ones(1, 2))
+    copy.load_state_dict({"saved": None})  # an older checkpoint, before any safe episode
+    assert not copy.restore()
 
 
 def test_guard_falls_back_once_when_the_update_kept_nothing():

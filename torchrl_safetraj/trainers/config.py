@@ -52,7 +52,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
-        "gp_restart": True,
+        # the restarted GP is the better fit, but with it the search was slower: seeds 0 and 1
+        # had no success in 8 episodes (docs/notes/2026-12-22-gp-restart.md)
+        "gp_restart": False,
     },
     "panda": {
         "episodes": 25,

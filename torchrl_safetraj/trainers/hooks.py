@@ -28,7 +28,7 @@ each step's loss outputs into it, the guard reads them, the evaluation summarise
 :class:`UpdateGuard` keeps rejection sampling from freezing the policy where every imagined
 trajectory is rejected: it undoes a step that leads there, and an update rejected from its
 first step restarts from :class:`LastSafePolicy` (the last learned policy that ran a real
-episode without violation).
+episode without violation; before any, the initial policy).
 
 The first ``J`` episodes are collected by :class:`WarmupPolicy` with uniform random actions
 (they pre-train the GP); no policy step runs until they are in. After the last episode no
@@ -315,15 +315,20 @@ class LastSafePolicy(TrainerHookBase):
     The way out of the state no policy step can leave: when the model rejects the current
     policy from every start (after a real episode broke the constraint, its data make the
     model sure of it), the update starts again from the last policy that the *real* system
-    showed to be safe (:class:`ModelRefit`'s ``fallback``). Checkpointed with the Trainer.
+    showed to be safe (:class:`UpdateGuard`'s ``fallback``). Until a learned policy has run
+    a safe episode, that is the policy as it was built (the cart-pole's is the zero force):
+    a run whose first learned policy violated otherwise skipped every later update, the
+    model rejecting that policy from every start (measured: 8 of 8 episodes violating,
+    docs/notes/2026-12-22-gp-restart.md). Checkpointed with the Trainer.
 
     Args:
-        policy: the policy module whose ``state_dict`` is kept and restored.
+        policy: the policy module whose ``state_dict`` is kept and restored; its parameters
+            now are the first ones kept.
     """
 
     def __init__(self, policy: torch.nn.Module) -> None:
         self.policy = policy
-        self.saved: dict[str, torch.Tensor] | None = None
+        self.saved: dict[str, torch.Tensor] | None = state_copy(policy)
 
     def record(self, row: dict) -> None:
         """Keeps the policy's parameters if ``row`` (a metrics row) is a safe learned episode."""
@@ -331,7 +336,8 @@ class LastSafePolicy(TrainerHookBase):
             self.saved = state_copy(self.policy)
 
     def restore(self) -> bool:
-        """Loads the kept parameters into the policy; ``False`` if there are none yet."""
+        """Loads the kept parameters into the policy; ``False`` if there are none (a
+        checkpoint of an older safetraj, written before any safe episode)."""
         if self.saved is None:
             return False
         self.policy.load_state_dict(self.saved)
