@@ -9,11 +9,14 @@ Rows, each timed once in this process (a fit takes seconds):
 
 * ``exact``: ``GPDynamics(4, 1).fit(train)`` from scratch;
 * ``exact warm``: the refit after a fit on the first N - 50 transitions (one episode less), as
-  the training loop refits before every episode; the time is the refit's alone;
+  the training loop refits before every episode (``restart=False``, ``safetraj train``'s
+  default); the time is the refit's alone;
+* ``exact restart``: the same refit with ``restart=True`` (the class's default): also from the
+  default start, each output keeping the better of the two;
 * ``previous``: this library's fit before issue 17 (gpytorch, 100 L-BFGS iterations on all the
   data; ``benchmarks/_fit_baselines.py``), at N <= 1000 only (it takes minutes beyond);
 * ``botorch``: ``fit_gpytorch_mll`` on a ``ModelListGP`` of four ``SingleTaskGP`` (N <= 1000);
-* ``sparse`` / ``sparse warm`` / ``sparse previous``: the same with ``num_inducing=256``.
+* ``sparse`` / ``sparse warm`` / ``sparse restart`` / ``sparse previous``: the same with ``num_inducing=256``.
 
 ``ratio`` is the row's time over the ``botorch`` time at the same N (exact rows) or over the
 ``sparse previous`` time (sparse rows, where run).
@@ -60,10 +63,11 @@ def rows(n: int, kind: str, baselines: bool) -> list[tuple[str, float, float]]:
     torch.manual_seed(0)
     gp, seconds = _timed(lambda: GPDynamics(D, U, **kwargs).fit(train))
     out = [(kind, seconds, held_out_log_likelihood(gp, test))]
-    torch.manual_seed(0)
-    warm = GPDynamics(D, U, **kwargs).fit(train[: n - EPISODE])
-    _, seconds = _timed(lambda: warm.fit(train))
-    out.append((f"{kind} warm", seconds, held_out_log_likelihood(warm, test)))
+    for name, restart in (("warm", False), ("restart", True)):
+        torch.manual_seed(0)
+        refit = GPDynamics(D, U, restart=restart, **kwargs).fit(train[: n - EPISODE])
+        _, seconds = _timed(lambda refit=refit: refit.fit(train))
+        out.append((f"{kind} {name}", seconds, held_out_log_likelihood(refit, test)))
     if baselines and n <= BASELINE_MAX_N[kind]:
         torch.manual_seed(0)
         old, seconds = _timed(lambda: previous_fit(train, D, U, **kwargs))

@@ -38,23 +38,23 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         "episodes": 8,
         # the search that finds the swing-up and the hold within 8 episodes (docs/train.md):
         # 256 paths and start states drawn once per update, 400 Adam steps from lr 0.03 on a
-        # reward that starts 1 m wide, steps that keep under half the trajectories undone,
-        # the model's LQR feedback at the upright, and each update ending with the best
-        # policy it visited (scored every 20 steps)
+        # reward that starts 1 m wide, steps that keep under 40 % of the trajectories undone,
+        # the model's LQR feedback at the upright, each update ending with the best policy it
+        # visited (scored every 20 steps), and GP refits that also start from scratch
         "num_paths": 256,
         "fixed_samples": True,
         "policy_steps": 400,
         "lr": 0.03,
         "reward_width_start": 1.0,
-        "min_kept_fraction": 0.5,
+        "min_kept_fraction": 0.4,
         "goal_feedback": True,
         "select_interval": 20,
         "path_pool": 0,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,
-        # the restarted GP is the better fit, but with it the search was slower: seeds 0 and 1
-        # had no success in 8 episodes (docs/notes/2026-12-22-gp-restart.md)
-        "gp_restart": False,
+        # a warm-started GP kept the cart's acceleration as noise and its paths called
+        # violating policies safe (docs/notes/2026-12-22-gp-restart.md)
+        "gp_restart": True,
     },
     "panda": {
         "episodes": 25,
