@@ -63,11 +63,11 @@ def test_the_cartpole_search_defaults_and_the_pandas():
         400,
         0.03,
     )
-    assert (cart.reward_width_start, cart.min_kept_fraction, cart.num_centers) == (1.0, 0.5, 100)
-    assert cart.goal_feedback
+    assert (cart.reward_width_start, cart.min_kept_fraction, cart.num_centers) == (1.0, 0.4, 100)
+    assert cart.goal_feedback and cart.gp_restart
     panda = TrainConfig(task="panda").resolve()
     assert (panda.fixed_samples, panda.lr, panda.min_kept_fraction) == (False, 0.01, 0.0)
-    assert panda.reward_width_start is None and not panda.goal_feedback
+    assert panda.reward_width_start is None and not panda.goal_feedback and not panda.gp_restart
     # explicit values win; the task's width turns the wide start off
     assert TrainConfig(task="cartpole", lr=0.01).resolve().lr == 0.01
 

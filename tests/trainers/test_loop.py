@@ -24,6 +24,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Transform
 
 import torchrl_safetraj.trainers.loop as loop
+from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import evaluation_metrics, make_real_env
@@ -498,3 +499,11 @@ def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):
             assert torch.get_num_threads() == expected == loop.run_threads(threads)
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize(("task", "restart"), [("cartpole", True), ("panda", False)])
+def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, restart):
+    model, _ = loop.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
+    assert model.restart is restart
+    flipped = TrainConfig(task=task, gp_restart=not restart).resolve()
+    assert loop.make_world_model(flipped, get_task(task))[0].restart is not restart
