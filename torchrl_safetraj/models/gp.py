@@ -71,10 +71,10 @@ class GPDynamics(nn.Module):
             subset stage of a fit from scratch, or alone in a warm-started refit (which thus
             costs about ``refine_iter`` evaluations of the full likelihood).
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
-        restart: a refit also starts from the default hyper-parameters (see :meth:`fit`);
-            ``False``: only if the warm start diverges, at half the cost.
         fit_tolerance: L-BFGS stops when the loss (per datum, summed over outputs) changes by
             less than this.
+        restart: a refit also starts from the default hyper-parameters (see :meth:`fit`);
+            ``False``: only if the warm start diverges, at half the cost.
         dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
             can be cast for fast rollouts with ``sample_paths(..., dtype=torch.float32)``.
 
