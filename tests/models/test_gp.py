@@ -7,6 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_safetraj.models import GPDynamics
+from torchrl_safetraj.models.gp import _raw
 
 from .conftest import toy_transitions
 
@@ -269,15 +270,7 @@ def test_refit_keeps_the_better_start_of_every_output():
         gp.fit(clean)
         x = (gp.train_inputs - gp.input_mean) / gp.input_std
         y = ((gp.train_targets - gp.target_mean) / gp.target_std).T
-        raw = torch.cat(
-            [
-                gp.covar_module.base_kernel.raw_lengthscale.detach().squeeze(-2),
-                gp.covar_module.raw_outputscale.detach().unsqueeze(-1),
-                gp.likelihood.noise_covar.raw_noise.detach(),
-            ],
-            dim=-1,
-        )
-        losses[name] = gp._output_losses(x, y, raw, None)
+        losses[name] = gp._output_losses(x, y, _raw(gp.covar_module, gp.likelihood), None)
     best = torch.minimum(losses["warm"], losses["cold"])
     assert torch.allclose(losses["both"], best, atol=1e-6), losses
     assert (losses["warm"] - losses["cold"]).abs().max() > 0.1  # the starts differ

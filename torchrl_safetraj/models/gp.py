@@ -441,7 +441,7 @@ class GPDynamics(nn.Module):
 
     def _optimise(self, x, y, raw, inducing, warm):
         """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data."""
-        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+        floors = self._floors
         num_data = x.shape[0]
         subset = self.fit_subset_size
         if inducing is not None:
@@ -468,6 +468,11 @@ class GPDynamics(nn.Module):
                 break
         return raw, inducing, loss
 
+    @property
+    def _floors(self) -> dict[str, float]:
+        """The lower bounds the fitting objectives take."""
+        return {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+
     def _best_per_output(self, x, y, candidates):
         """``(raw, inducing)`` taking each output's hyper-parameters (and inducing inputs)
         from the candidate with the lowest loss on that output (the outputs are independent)."""
@@ -483,7 +488,7 @@ class GPDynamics(nn.Module):
 
     def _output_losses(self, x, y, raw, inducing) -> Tensor:
         """The loss of every output on all data, ``(D,)`` (``+inf`` where it fails)."""
-        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+        floors = self._floors
         losses = []
         for d in range(y.shape[0]):
             if inducing is None:
