@@ -104,6 +104,7 @@ def test_names_and_paths():
         ({"world_model": "mlp"}, r"unknown world_model 'mlp'; choose one of: gp, ensemble"),
         ({"wandb": "yes"}, r"unknown wandb 'yes'; choose one of: offline, online, disabled"),
         ({"video": "yes"}, r"video must be true or false, got 'yes'"),
+        ({"gp_restart": "no"}, r"gp_restart must be true or false, got .no."),
         ({"name": "a/b"}, r"name must not contain '/', got 'a/b'"),
         ({"num_inducing": 0}, r"num_inducing must be an integer >= 1, got 0"),
         ({"reward_width_start": 0.0}, r"reward_width_start must be a positive number or none"),

@@ -480,10 +480,10 @@ class GPDynamics(nn.Module):
         if len(candidates) == 1:
             return raw, inducing
         losses = torch.stack([self._output_losses(x, y, *c) for c in candidates])  # (C, D)
-        best = losses.argmin(0)
-        raw = torch.stack([candidates[c][0][d] for d, c in enumerate(best.tolist())])
+        best, outputs = losses.argmin(0), torch.arange(losses.shape[1])
+        raw = torch.stack([c[0] for c in candidates])[best, outputs]
         if inducing is not None:
-            inducing = torch.stack([candidates[c][1][d] for d, c in enumerate(best.tolist())])
+            inducing = torch.stack([c[1] for c in candidates])[best, outputs]
         return raw, inducing
 
     def _output_losses(self, x, y, raw, inducing) -> Tensor:

@@ -263,7 +263,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not 0 < value <= 1:
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
-        for name in ("fixed_samples", "video", "progress", "goal_feedback"):
+        for name in ("fixed_samples", "video", "progress", "goal_feedback", "gp_restart"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
         for name in ("output_dir", "name"):
