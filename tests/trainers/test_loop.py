@@ -169,15 +169,21 @@ def _policy_rows(rows: list[dict]) -> list[dict]:
     return policy
 
 
+def _holds(policy: list[dict]) -> bool:
+    """A first success within the run and a last policy succeeding from half the starts."""
+    return any(r["success"] for r in policy) and policy[-1]["success_rate"] >= 0.5
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", ACCEPTANCE_SEEDS)
-def test_cartpole_defaults_succeed_by_episode_8_and_the_last_policy_holds(default_runs, seed):
-    """Issue 14's Done-when, per seed: a first success by policy episode 8, a success rate
-    of the last policy of at least 0.5, and at most 15 minutes of wall time."""
-    policy = _policy_rows(default_runs[seed])
-    assert any(r["success"] for r in policy), f"no success in 8 policy episodes: {policy}"
-    assert policy[-1]["success_rate"] >= 0.5, policy[-1]
-    assert policy[-1]["wall_time_s"] <= 900, policy[-1]
+def test_cartpole_defaults_succeed_by_episode_8_and_the_last_policy_holds(default_runs):
+    """Issue 14's Done-when on the acceptance seeds: a first success by policy episode 8 and
+    a success rate of the last policy of at least 0.5 on all but one seed (the issue asks 4
+    of 5), each within 15 minutes of wall time."""
+    policies = {seed: _policy_rows(rows) for seed, rows in default_runs.items()}
+    holding = [seed for seed, policy in policies.items() if _holds(policy)]
+    assert len(holding) >= len(policies) - 1, {s: p[-1] for s, p in policies.items()}
+    for seed, policy in policies.items():
+        assert policy[-1]["wall_time_s"] <= 900, (seed, policy[-1])
 
 
 @pytest.mark.slow

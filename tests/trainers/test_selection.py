@@ -64,7 +64,8 @@ def _setup(make_linear_gp, box_task, drifts, *, min_kept_fraction=0.0, interval=
 
 
 def _task_score(loss, force: float) -> tuple[float, float]:
-    """The independent reference: J at the task's width and the kept fraction of ``force``."""
+    """The independent reference: J over the kept trajectories at the task's width and the
+    kept fraction of ``force``."""
     policy = loss.actor_network.module
     with torch.no_grad():
         policy.force.fill_(force)
@@ -110,21 +111,36 @@ def test_the_start_is_kept_when_no_step_improves_on_it(make_linear_gp, box_task)
     assert float(policy.force.detach()) == 0.2 and state.update["selected_step"] == 0
 
 
-@pytest.mark.parametrize("min_kept_fraction, winner", [(0.0, 0.2), (0.75, 0.0)])
-def test_a_policy_keeping_too_few_trajectories_never_wins(
-    make_linear_gp, box_task, min_kept_fraction, winner
-):
+def test_a_rejected_trajectory_counts_as_earning_nothing(make_linear_gp, box_task):
     # two paths drift outwards, so the push that reaches the target breaks the bound on them
     drifts = [0.015, 0.015, 0.0, 0.0]
-    selection, policy, loss, state, stats = _setup(
-        make_linear_gp, box_task, drifts, min_kept_fraction=min_kept_fraction
-    )
+    selection, policy, loss, state, stats = _setup(make_linear_gp, box_task, drifts)
     (push, push_kept), (still, still_kept) = _task_score(loss, 0.2), _task_score(loss, 0.0)
-    assert push > still and push_kept == 0.5 and still_kept == 1.0  # the premise
+    # the premise: J over the kept paths prefers the push, J times the kept share does not
+    assert push > still and push_kept == 0.5 and still_kept == 1.0 and push * 0.5 < still
     with torch.no_grad():
         policy.force.fill_(0.0)
     _update(selection, policy, stats, [0.2] * 10)
-    assert float(policy.force.detach()) == winner
+    assert float(policy.force.detach()) == 0.0 and state.update["selected_step"] == 0
+    assert selection.best_score == pytest.approx(still)
+
+
+@pytest.mark.parametrize("min_kept_fraction, winner", [(0.0, 0.2), (0.8, -0.2)])
+def test_a_policy_keeping_too_few_trajectories_never_wins(
+    make_linear_gp, box_task, min_kept_fraction, winner
+):
+    # one path drifts outwards: the push keeps 3 of 4 paths and still outscores the pull
+    selection, policy, loss, state, stats = _setup(
+        make_linear_gp, box_task, [0.015, 0.0, 0.0, 0.0], min_kept_fraction=min_kept_fraction
+    )
+    (push, push_kept), (pull, pull_kept) = _task_score(loss, 0.2), _task_score(loss, -0.2)
+    assert push * push_kept > pull and push_kept == 0.75 and pull_kept == 1.0  # the premise
+    with torch.no_grad():
+        policy.force.fill_(-0.2)
+    _update(selection, policy, stats, [0.2] * 10)
+    assert float(policy.force.detach()) == pytest.approx(winner)
+    if winner == 0.2:
+        assert selection.best_score == pytest.approx(push * push_kept)
 
 
 def test_nothing_qualifies_leaves_the_last_policy(make_linear_gp, box_task):

@@ -28,14 +28,17 @@ class BestImaginedPolicy(TrainerHookBase):
     current parameters are scored by one imagined rollout without a graph
     (:meth:`~torchrl_safetraj.objectives.PILCOLoss.imagined_returns`) from the update's start
     states, at the task's own reward width (not the widened one of
-    :class:`~.hooks.RewardWidthSchedule`). The score is the estimate ``J`` of the paper's
-    Eq. 8 over the kept trajectories; parameters compete only if they keep at least
-    ``min_kept_fraction`` of the trajectories (the guard's chance constraint), so a
-    violating trajectory never adds to a score and a policy the model predicts to violate
-    from most starts never wins. After the last step the winner is loaded into the policy
-    and the step it was scored at goes into the update's ``selected_step`` column (0: the
-    update's start, which is the previous policy with this update's goal feedback gain). If
-    no parameters qualified, the policy stays where the steps left it.
+    :class:`~.hooks.RewardWidthSchedule`). The score is the kept trajectories' return summed
+    and divided by all ``P`` of them: the paper's Eq. 8 estimate ``J`` times the kept
+    fraction, as if a rejected trajectory earned nothing, so a violating trajectory never
+    adds to a score and of two policies with the same ``J`` the one the model predicts safe
+    from more starts wins. Parameters compete only if they keep at least
+    ``min_kept_fraction`` of the trajectories (the guard's chance constraint). Outside mode
+    ``"rejection"`` every trajectory is kept and the score is ``J``. After the last step the
+    winner is loaded into the policy and the step it was scored at goes into the update's
+    ``selected_step`` column (0: the update's start, which is the previous policy with this
+    update's goal feedback gain). If no parameters qualified, the policy stays where the
+    steps left it.
 
     With ``fixed_samples`` (:class:`~.hooks.ModelRefit`) every score of an update meets the
     same functions and start states, so scores differ by the policy only. The candidates'
@@ -90,13 +93,13 @@ class BestImaginedPolicy(TrainerHookBase):
         self._scored_at = -1  # the step count of the latest score
 
     def score(self) -> tuple[float, float]:
-        """The current parameters' ``J`` at the task's reward width (``-inf`` if nothing
+        """The current parameters' score at the task's reward width (``-inf`` if nothing
         is kept) and their kept fraction, on the update's start states."""
         base_env = self.refit.base_env
         with torch.no_grad(), base_env.widened(None):
             returns, kept = self.loss.imagined_returns(self.refit.start.clone())
         num_kept = int(kept.sum())
-        value = float(returns[kept].mean()) if num_kept else -math.inf
+        value = float(returns[kept].sum() / kept.numel()) if num_kept else -math.inf
         return value, num_kept / kept.numel()
 
     def consider(self) -> None:
