@@ -112,14 +112,33 @@ def test_a_fit_from_scratch_uses_a_subset_then_all_data_and_a_warm_refit_only_al
     sizes = _stage_sizes(monkeypatch)
     torch.manual_seed(0)
     gp = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=4).fit(data[:100])
-    assert sizes == [(50, 30), (100, 4)]
+    per_output = lambda *stages: [s for s in stages for _ in range(2)]  # noqa: E731
+    assert sizes == per_output((50, 30), (100, 4))
     sizes.clear()
     gp.fit(data)
-    assert sizes == [(120, 4), (50, 30), (120, 4)]  # the warm start, then the default start
+    # the warm start, then the default start
+    assert sizes == per_output((120, 4), (50, 30), (120, 4))
     sizes.clear()
     gp.restart = False
     gp.fit(data)
-    assert sizes == [(120, 4)]
+    assert sizes == per_output((120, 4))
+
+
+@pytest.mark.parametrize("num_inducing", [None, 10])
+def test_each_output_is_fitted_on_its_own(num_inducing):
+    """An output's hyper-parameters do not depend on the other outputs' targets (one L-BFGS
+    per output: a run on the summed loss would share its line search between them)."""
+    data = toy_transitions(120, seed=7)
+    noisy = data.clone()
+    g = torch.Generator().manual_seed(1)
+    noisy["next", "observation"][:, 1] += torch.randn(120, generator=g, dtype=torch.float64)
+    fits = []
+    for d in (data, noisy):
+        torch.manual_seed(0)
+        gp = GPDynamics(2, 1, num_inducing=num_inducing, fit_subset_size=50, max_iter=30)
+        fits.append(_raw(gp.fit(d).covar_module, gp.likelihood))
+    assert torch.equal(fits[0][0], fits[1][0])
+    assert not torch.allclose(fits[0][1], fits[1][1])
 
 
 def test_refine_iter_improves_the_subset_fit():

@@ -209,7 +209,9 @@ def test_refit_with_lengthscales_at_their_floor():
     torch.manual_seed(0)
     data = _noise_transitions(60)
     gp = GPDynamics(8, 2).fit(data[:30])
-    assert torch.isclose(gp._normalised_lengthscale().min(), torch.tensor(0.1).double())
+    with torch.no_grad():  # put every length-scale on the floor
+        gp.covar_module.base_kernel.raw_lengthscale.fill_(-100.0)
+    assert torch.allclose(gp._normalised_lengthscale(), torch.tensor(0.1).double())
     gp.fit(data)  # raised "out of bounds of its current constraints" before
     assert (gp._normalised_lengthscale() >= 0.1).all()
 

@@ -1,8 +1,9 @@
 """Maximum marginal likelihood for ``D`` independent GPs with ARD RBF kernels (Eq. 4).
 
-The ``D`` outputs are one batch: one batched kernel, one batched Cholesky factorisation per
-evaluation, and one L-BFGS run on the sum of the per-datum losses (the sum is separable, so its
-optimum is every output's optimum).
+The objectives take the ``D`` outputs as one batch (one batched kernel, one batched Cholesky
+factorisation per evaluation) and return the sum of their per-datum losses. :class:`GPDynamics`
+calls them one output at a time, with its own L-BFGS run for each: the sum is separable, but one
+run on it shares a line search and a curvature history between outputs of different scales.
 
 ==========================================  ================================================
 paper / Titsias [21]                        here

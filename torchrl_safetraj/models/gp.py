@@ -64,15 +64,15 @@ class GPDynamics(nn.Module):
         mean_ridge: ridge penalty of the linear mean, as a fraction of the standardised inputs'
             unit variance (``W`` minimises ``|Y - X W^T|^2 + mean_ridge N |W|^2`` on standardised
             data); it keeps the fit well posed with fewer transitions than inputs.
-        max_iter: L-BFGS iterations on at most ``fit_subset_size`` transitions: all of them
+        max_iter: L-BFGS iterations (per output) on at most ``fit_subset_size`` transitions: all of them
             when there are no more, else a random subset of that many (an evaluation ``(N /
             fit_subset_size)^3`` times cheaper) as the first stage of a fit from scratch.
-        refine_iter: L-BFGS iterations on all ``N > fit_subset_size`` transitions: after the
+        refine_iter: L-BFGS iterations (per output) on all ``N > fit_subset_size`` transitions: after the
             subset stage of a fit from scratch, or alone in a warm-started refit (which thus
             costs about ``refine_iter`` evaluations of the full likelihood).
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
-        fit_tolerance: L-BFGS stops when the loss (per datum, summed over outputs) changes by
-            less than this.
+        fit_tolerance: an output's L-BFGS stops when its loss per datum changes by less than
+            this.
         restart: a refit also starts from the default hyper-parameters (see :meth:`fit`);
             ``False``: only if the warm start diverges, at half the cost.
         dtype: dtype of the model's state; fitting in ``torch.float64`` is recommended, paths
@@ -207,8 +207,8 @@ class GPDynamics(nn.Module):
     def fit(self, data: TensorDictBase) -> GPDynamics:
         """Fits the hyper-parameters by maximum marginal likelihood (Eq. 4).
 
-        The ``D`` outputs are fitted as one batch with the analytic gradient of the exact
-        likelihood (or autograd through Titsias' collapsed bound for the sparse GP; see
+        Each of the ``D`` outputs is fitted by its own L-BFGS run, with the analytic gradient of
+        the exact likelihood (or autograd through Titsias' collapsed bound for the sparse GP; see
         :mod:`._fitting`). From scratch, L-BFGS runs ``max_iter`` iterations on a random subset of
         ``fit_subset_size`` transitions, then ``refine_iter`` on all of them (``max_iter`` on
         all of them if there are no more than ``fit_subset_size``). A refit warm-starts from the
@@ -440,8 +440,10 @@ class GPDynamics(nn.Module):
         yield covar, likelihood, inducing, False
 
     def _optimise(self, x, y, raw, inducing, warm):
-        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data."""
-        floors = self._floors
+        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data.
+
+        Every stage runs one L-BFGS per output (see :meth:`_minimise_output`).
+        """
         num_data = x.shape[0]
         subset = self.fit_subset_size
         if inducing is not None:
@@ -454,18 +456,41 @@ class GPDynamics(nn.Module):
             stages = [(subset, self.max_iter), (num_data, self.refine_iter)]
         generator = torch.Generator().manual_seed(0)
         for size, max_iter in stages:
-            options = {"max_iter": max_iter, "tolerance": self.fit_tolerance}
             rows = torch.randperm(num_data, generator=generator)[:size].sort().values
             x_s, y_s = (x, y) if size == num_data else (x[rows], y[:, rows])
-            if inducing is None:
-                objective = exact_objective(x_s, y_s, **floors)
-                (raw,), loss, _ = minimise(objective, [raw], **options)
-            else:
-                jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
-                objective = sparse_objective(x_s, y_s, jitter=jitter, **floors)
-                (raw, inducing), loss, _ = minimise(objective, [raw, inducing], **options)
+            fitted = [
+                self._minimise_output(
+                    x_s,
+                    y_s[d : d + 1],
+                    raw[d : d + 1],
+                    None if inducing is None else inducing[d : d + 1],
+                    max_iter,
+                )
+                for d in range(y.shape[0])
+            ]
+            raw = torch.cat([out[0] for out in fitted])
+            if inducing is not None:
+                inducing = torch.cat([out[1] for out in fitted])
+            loss = torch.stack([out[2] for out in fitted]).sum()
             if not torch.isfinite(loss):
                 break
+        return raw, inducing, loss
+
+    def _minimise_output(self, x, y, raw, inducing, max_iter):
+        """L-BFGS on one output: ``y (1, n)``, ``raw (1, E + 2)``, ``inducing (1, M, E)``.
+
+        The outputs are independent, but one L-BFGS on their summed loss shares its line search
+        and curvature history between them and converges far more slowly: on N = 1000
+        cart-pole transitions it ended 0.013 nats per datum below these per-output runs in held-out
+        log-likelihood, in twice the time (docs/benchmarks.md).
+        """
+        options = {"max_iter": max_iter, "tolerance": self.fit_tolerance}
+        if inducing is None:
+            (raw,), loss, _ = minimise(exact_objective(x, y, **self._floors), [raw], **options)
+            return raw, None, loss
+        jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
+        objective = sparse_objective(x, y, jitter=jitter, **self._floors)
+        (raw, inducing), loss, _ = minimise(objective, [raw, inducing], **options)
         return raw, inducing, loss
 
     @property
