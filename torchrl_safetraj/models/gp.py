@@ -64,12 +64,14 @@ class GPDynamics(nn.Module):
         mean_ridge: ridge penalty of the linear mean, as a fraction of the standardised inputs'
             unit variance (``W`` minimises ``|Y - X W^T|^2 + mean_ridge N |W|^2`` on standardised
             data); it keeps the fit well posed with fewer transitions than inputs.
-        max_iter: L-BFGS iterations (per output) on at most ``fit_subset_size`` transitions: all of them
-            when there are no more, else a random subset of that many (an evaluation ``(N /
-            fit_subset_size)^3`` times cheaper) as the first stage of a fit from scratch.
-        refine_iter: L-BFGS iterations (per output) on all ``N > fit_subset_size`` transitions: after the
-            subset stage of a fit from scratch, or alone in a warm-started refit (which thus
-            costs about ``refine_iter`` evaluations of the full likelihood).
+        max_iter: L-BFGS iterations (per output) on at most ``fit_subset_size`` transitions:
+            all of them when there are no more, else a random subset of that many (an
+            evaluation ``(N / fit_subset_size)^3`` times cheaper) as the first stage of a fit
+            from scratch.
+        refine_iter: L-BFGS iterations (per output) on all ``N > fit_subset_size``
+            transitions: after the subset stage of a fit from scratch, or alone in a
+            warm-started refit (which thus costs about ``refine_iter`` evaluations of the full
+            likelihood).
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
         fit_tolerance: an output's L-BFGS stops when its loss per datum changes by less than
             this.
@@ -480,9 +482,10 @@ class GPDynamics(nn.Module):
         """L-BFGS on one output: ``y (1, n)``, ``raw (1, E + 2)``, ``inducing (1, M, E)``.
 
         The outputs are independent, but one L-BFGS on their summed loss shares its line search
-        and curvature history between them and converges far more slowly: on N = 1000
-        cart-pole transitions it ended 0.013 nats per datum below these per-output runs in held-out
-        log-likelihood, in twice the time (docs/benchmarks.md).
+        and curvature history between them and converges more slowly: on six sets of N = 1000
+        cart-pole transitions, with the same iterations, it ended 0.02 nats per transition and
+        output below the per-output runs in held-out log-likelihood, in 1.8x their time
+        (docs/benchmarks.md).
         """
         options = {"max_iter": max_iter, "tolerance": self.fit_tolerance}
         if inducing is None:
