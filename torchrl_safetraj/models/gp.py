@@ -487,19 +487,20 @@ class GPDynamics(nn.Module):
         output below the per-output runs in held-out log-likelihood, in 1.8x their time
         (docs/benchmarks.md).
         """
-        options = {"max_iter": max_iter, "tolerance": self.fit_tolerance}
-        if inducing is None:
-            (raw,), loss, _ = minimise(exact_objective(x, y, **self._floors), [raw], **options)
-            return raw, None, loss
-        jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
-        objective = sparse_objective(x, y, jitter=jitter, **self._floors)
-        (raw, inducing), loss, _ = minimise(objective, [raw, inducing], **options)
-        return raw, inducing, loss
+        params = [raw] if inducing is None else [raw, inducing]
+        objective = self._objective(x, y, sparse=inducing is not None)
+        params, loss, _ = minimise(
+            objective, params, max_iter=max_iter, tolerance=self.fit_tolerance
+        )
+        return params[0], params[1] if inducing is not None else None, loss
 
-    @property
-    def _floors(self) -> dict[str, float]:
-        """The lower bounds the fitting objectives take."""
-        return {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+    def _objective(self, x, y, *, sparse: bool):
+        """The exact or the sparse fitting objective on ``(x, y)``, with the model's floors."""
+        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
+        if not sparse:
+            return exact_objective(x, y, **floors)
+        jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
+        return sparse_objective(x, y, jitter=jitter, **floors)
 
     def _best_per_output(self, x, y, candidates):
         """``(raw, inducing)`` taking each output's hyper-parameters (and inducing inputs)
@@ -516,15 +517,11 @@ class GPDynamics(nn.Module):
 
     def _output_losses(self, x, y, raw, inducing) -> Tensor:
         """The loss of every output on all data, ``(D,)`` (``+inf`` where it fails)."""
-        floors = self._floors
         losses = []
         for d in range(y.shape[0]):
-            if inducing is None:
-                loss, _ = exact_objective(x, y[d : d + 1], **floors)(raw[d : d + 1])
-            else:
-                jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
-                objective = sparse_objective(x, y[d : d + 1], jitter=jitter, **floors)
-                loss, *_ = objective(raw[d : d + 1], inducing[d : d + 1])
+            params = [raw[d : d + 1]] if inducing is None else [raw[d : d + 1], inducing[d : d + 1]]
+            objective = self._objective(x, y[d : d + 1], sparse=inducing is not None)
+            loss, *_ = objective(*params)
             losses.append(loss)
         return torch.stack(losses)
 
