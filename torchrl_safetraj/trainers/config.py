@@ -115,7 +115,7 @@ class TrainConfig:
     # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)
     dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
     num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
-    gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit, warm-started.
+    gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit and output, warm-started.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
     gp_min_lengthscale: float | None = None  #: GP only: length-scale floor (standardised units).
     gp_restart: bool | None = None  #: GP only: refits start also from the default; best per output.
