@@ -205,7 +205,10 @@ def test_torchrl_check_env_specs_and_info_keys():
     env = GymEnv("SafeCartPole-v0").set_info_dict_reader(reader)
     check_env_specs(env)
     env.set_seed(0)
-    rollout = env.rollout(60)  # random forces hit a bound well before 50 steps
+    # the random forces come from torch's global generator: 3 of 300 of its seeds keep the cart
+    # inside the bounds for all 50 steps; seed 0 hits one at step 15
+    torch.manual_seed(0)
+    rollout = env.rollout(60)
     assert rollout["next", "terminated"][-1].item()
     assert rollout["next", "violation"][-1].item() and rollout["next", "cost"][-1].item() == 1.0
     assert not rollout["next", "violation"][:-1].any()
