@@ -484,8 +484,8 @@ class GPDynamics(nn.Module):
         The outputs are independent, but one L-BFGS on their summed loss shares its line search
         and curvature history between them and converges more slowly: on six sets of N = 1000
         cart-pole transitions, with the same iterations, it ended 0.02 nats per transition and
-        output below the per-output runs in held-out log-likelihood, in 1.8x their time
-        (docs/benchmarks.md).
+        output below the per-output runs in held-out log-likelihood, and on one of them took
+        5.5 s against their 3.0 s (docs/benchmarks.md).
         """
         params = [raw] if inducing is None else [raw, inducing]
         objective = self._objective(x, y, sparse=inducing is not None)
