@@ -67,7 +67,10 @@ def test_the_cartpole_search_defaults_and_the_pandas():
     assert cart.goal_feedback and cart.gp_restart
     panda = TrainConfig(task="panda").resolve()
     assert (panda.fixed_samples, panda.lr, panda.min_kept_fraction) == (False, 0.01, 0.0)
-    assert panda.reward_width_start is None and not panda.goal_feedback and not panda.gp_restart
+    assert panda.reward_width_start is None and not panda.goal_feedback and panda.gp_restart
+    # both start from zero action; only the Panda's updates are guarded against explosions
+    assert cart.init_weight_std == panda.init_weight_std == 0.0
+    assert (cart.explosion_factor, panda.explosion_factor) == (0.0, 1000.0)
     # explicit values win; the task's width turns the wide start off
     assert TrainConfig(task="cartpole", lr=0.01).resolve().lr == 0.01
 
@@ -99,6 +102,7 @@ def test_names_and_paths():
         ({"lr_decay": 1.5}, r"lr_decay must be a number in \(0, 1\], got 1.5"),
         ({"gradient_decay": 0.0}, r"gradient_decay must be a number in \(0, 1\], got 0.0"),
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
+        ({"explosion_factor": 0.5}, r"explosion_factor must be 0 \(no guard\) or a number > 1"),
         ({"policy_lengthscale": 0.0}, r"policy_lengthscale must be a positive number, got 0.0"),
         ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),
         ({"world_model": "mlp"}, r"unknown world_model 'mlp'; choose one of: gp, ensemble"),

@@ -312,30 +312,42 @@ def test_guard_ends_the_update_after_patience_skipped_steps_in_a_row():
         guard.before_step(batch)
 
 
+def _row(phase="policy", violation=0.0, success=0.0, episode=0):
+    return {"phase": phase, "violation": violation, "success": success, "episode": episode}
+
+
+def _fill(policy, value):
+    with torch.no_grad():
+        policy.weight.fill_(value)
+
+
 def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
     policy = torch.nn.Linear(2, 1)
-    with torch.no_grad():
-        policy.weight.fill_(-2.0)
+    _fill(policy, -2.0)
     memory = LastSafePolicy(policy)
-    with torch.no_grad():
-        policy.weight.fill_(1.0)
-    memory.record({"phase": "random", "violation": 0.0})  # random actions: not this policy
-    memory.record({"phase": "policy", "violation": 1.0})  # broke the constraint
-    with torch.no_grad():
-        policy.weight.fill_(3.0)
-    # nothing learned was safe yet: the policy as it was built
+    _fill(policy, 1.0)
+    memory.record(_row("random", success=1.0))  # random actions: not this policy
+    memory.record(_row(violation=1.0, success=0.0))  # broke the constraint
+    _fill(policy, 3.0)
+    # nothing learned was safe yet: the policy as it was built, for both fall-backs
     assert memory.restore() and torch.equal(policy.weight, torch.full((1, 2), -2.0))
-    with torch.no_grad():
-        policy.weight.fill_(1.0)
-    memory.record({"phase": "policy", "violation": 0.0})
-    with torch.no_grad():
-        policy.weight.fill_(5.0)
-    assert memory.restore() and torch.equal(policy.weight, torch.ones(1, 2))
+    _fill(policy, 3.0)
+    assert memory.restore_success() and torch.equal(policy.weight, torch.full((1, 2), -2.0))
+    _fill(policy, 1.0)
+    memory.record(_row(success=1.0, episode=4))  # safe and successful
+    _fill(policy, 2.0)
+    memory.record(_row(success=0.0, episode=5))  # safe, missed the target
+    _fill(policy, 5.0)
+    assert memory.restore() and torch.equal(policy.weight, torch.full((1, 2), 2.0))
+    assert memory.restore_success() and torch.equal(policy.weight, torch.ones(1, 2))
+    assert memory.succeeded_episode == 4
     copy = LastSafePolicy(torch.nn.Linear(2, 1))
     copy.load_state_dict(memory.state_dict())
-    assert copy.restore() and torch.equal(copy.policy.weight, torch.ones(1, 2))
-    copy.load_state_dict({"saved": None})  # an older checkpoint, before any safe episode
-    assert not copy.restore()
+    assert copy.restore_success() and torch.equal(copy.policy.weight, torch.ones(1, 2))
+    assert copy.restore() and torch.equal(copy.policy.weight, torch.full((1, 2), 2.0))
+    assert copy.succeeded_episode == 4
+    copy.load_state_dict({"saved": None, "succeeded": None, "succeeded_episode": None})
+    assert not copy.restore() and not copy.restore_success()
 
 
 def test_guard_falls_back_once_when_the_update_kept_nothing():

@@ -218,7 +218,9 @@ def test_the_fall_back_to_the_last_safe_policy_keeps_the_updates_goal_feedback_g
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     feedback = session.exp.policy.feedback
     assert feedback is not None and session.goal_feedback is not None  # the cart-pole default
-    session.safe_policy.record({"phase": "policy", "violation": False})  # gain 0 kept
+    session.safe_policy.record(
+        {"phase": "policy", "violation": False, "success": False}
+    )  # gain 0 kept
     gain = torch.tensor([[-4.0, 30.0, -4.5, 5.0]])
     session.goal_feedback.gain, session.goal_feedback.learned = gain, True
     with torch.no_grad():

@@ -37,11 +37,15 @@ def test_update_stats_summary():
         "skipped_updates": 1,
         "safe_fallbacks": 0,
         "grad_norm": pytest.approx(2.0),
+        "grad_norm_max": 4.0,
         "nonfinite_grads": 0,
+        "exploded_steps": 0,
+        "explosion_fallbacks": 0,
     }
     stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=0, norm=math.inf))
     assert stats.summary()["nonfinite_grads"] == 1
     assert stats.summary()["grad_norm"] == pytest.approx(2.0)  # over the finite ones
+    assert stats.summary()["grad_norm_max"] == 4.0
     stats.reset()
     assert math.isnan(stats.summary()["expected_return"]) and stats.steps == 0
     assert set(summary) <= set(UPDATE_COLUMNS)

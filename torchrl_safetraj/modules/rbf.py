@@ -203,7 +203,10 @@ class RBFPolicy(nn.Module):
             torch.Size([1, 100, 5])
             >>> policy(torch.randn(3, 4)).abs().max().item()  # the cart-pole's still start
             0.0
-            >>> RBFPolicy.for_task(get_task("panda"), num_centers=20).weights.std() > 0
+            >>> panda = get_task("panda")  # zero residuals at the ready pose: the arm holds still
+            >>> RBFPolicy.for_task(panda)(panda.init_mean.expand(3, -1)).abs().max().item()
+            0.0
+            >>> RBFPolicy.for_task(panda, init_weight_std=0.3).weights.std() > 0
             tensor(True)
         """
         num_centers = task.policy_centers if num_centers is None else num_centers

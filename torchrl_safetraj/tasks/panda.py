@@ -319,7 +319,10 @@ def make_panda_task(
         ceiling=float(ceiling),
         policy_centers=30,
         policy_lengthscale=1.0,
-        policy_init_weight_std=0.3,
+        # zero residuals hold the arm where it is, far below the ceiling: a run starts from, and
+        # falls back to, a policy that is safe by construction (random weights of std 0.3
+        # drove the arm through the ceiling on 4 of seeds 0-50, docs/panda_model.md)
+        policy_init_weight_std=0.0,
         action_limits_fn=functools.partial(panda_action_limits, action_bound=float(action_bound)),
     )
 

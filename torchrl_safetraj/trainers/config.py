@@ -55,6 +55,9 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # a warm-started GP kept the cart's acceleration as noise and its paths called
         # violating policies safe (docs/notes/2026-12-22-gp-restart.md)
         "gp_restart": True,
+        # measured without the guard; the penalty's gradient legitimately outgrows the
+        # reward's by 240x when the cart nears a bound (docs/notes/2026-12-cartpole-study.md)
+        "explosion_factor": 0.0,
     },
     "panda": {
         "episodes": 25,
@@ -69,14 +72,19 @@ TASK_DEFAULTS: dict[str, dict[str, Any]] = {
         # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
         "gp_mean": "linear",
         "gp_min_lengthscale": 0.5,
-        # a second start doubles a refit, about 40 s at N = 1250 with 14 outputs
-        "gp_restart": False,
+        # a refit warm-started for 10 iterations drifted to hyper-parameters 0.1-0.9 nats per
+        # datum and output worse than a fit from scratch, whose paths then exploded: keep the
+        # better of both per output (docs/panda_model.md)
+        "gp_restart": True,
         "fixed_samples": False,
         "lr": 0.01,
         "reward_width_start": None,
         "min_kept_fraction": 0.0,
         "goal_feedback": False,
         "select_interval": 0,
+        # an update whose gradients exploded walked a reaching policy off its target
+        # (docs/panda_model.md): fall back to the last policy that succeeded instead
+        "explosion_factor": 1000.0,
     },
 }
 
@@ -129,6 +137,9 @@ class TrainConfig:
     lr: float | None = None  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
+    explosion_factor: float | None = (
+        None  #: drop gradients this many times the run's recent median, and after 3 in an update fall back to the last policy that succeeded; 0: off.
+    )
     gradient_decay: float = 1.0  #: lambda in (0, 1]: gradient through k imagined steps x lambda^k.
     reward_width_start: float | None = None  #: reward width at each update's start (task's: off).
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
@@ -231,6 +242,13 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
+        if not _is_number(self.explosion_factor) or not (
+            self.explosion_factor == 0 or self.explosion_factor > 1
+        ):
+            raise ValueError(
+                "explosion_factor must be 0 (no guard) or a number > 1 (times the run's recent "
+                f"median gradient norm), got {self.explosion_factor!r}."
+            )
         if not _is_number(self.init_weight_std) or self.init_weight_std < 0:
             raise ValueError(
                 f"init_weight_std must be a number >= 0, got {self.init_weight_std!r}."

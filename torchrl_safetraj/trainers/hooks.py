@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -310,16 +311,22 @@ class GoalFeedbackLQR(TrainerHookBase):
 
 
 class LastSafePolicy(TrainerHookBase):
-    """The parameters of the last learned policy that ran a real episode without violation.
+    """The parameters of the last learned policies that ran a real episode without violation,
+    and that succeeded.
 
     The way out of the state no policy step can leave: when the model rejects the current
     policy from every start (after a real episode broke the constraint, its data make the
     model sure of it), the update starts again from the last policy that the *real* system
-    showed to be safe (:class:`UpdateGuard`'s ``fallback``). Until a learned policy has run
-    a safe episode, that is the policy as it was built (the cart-pole's is the zero force):
-    a run whose first learned policy violated otherwise skipped every later update, the
-    model rejecting that policy from every start (measured: 8 of 8 episodes violating,
-    docs/notes/2026-12-22-gp-restart.md). Checkpointed with the Trainer.
+    showed to be safe (:class:`UpdateGuard`'s ``fallback``, :meth:`restore`). Until a learned
+    policy has run a safe episode, that is the policy as it was built, which must itself be
+    safe (both tasks' initial policies act zero: the cart-pole's zero force, the Panda's zero
+    joint residuals): a run whose first learned policy violated otherwise skipped every later
+    update, the model rejecting that policy from every start (measured: 8 of 8 episodes
+    violating, docs/notes/2026-12-22-gp-restart.md).
+
+    :meth:`restore_success` is :class:`ExplosionGuard`'s fall-back: the last learned policy
+    whose real episode succeeded without violation (before any, the last safe one).
+    Checkpointed with the Trainer.
 
     Args:
         policy: the policy module whose ``state_dict`` is kept and restored; its parameters
@@ -329,25 +336,44 @@ class LastSafePolicy(TrainerHookBase):
     def __init__(self, policy: torch.nn.Module) -> None:
         self.policy = policy
         self.saved: dict[str, torch.Tensor] | None = state_copy(policy)
+        self.succeeded: dict[str, torch.Tensor] | None = None
+        self.succeeded_episode: int | None = None  # the episode the succeeded policy ran
 
     def record(self, row: dict) -> None:
-        """Keeps the policy's parameters if ``row`` (a metrics row) is a safe learned episode."""
+        """Keeps the policy's parameters if ``row`` (a metrics row) is a safe learned episode,
+        and separately if that episode also succeeded."""
         if row["phase"] == "policy" and not row["violation"]:
             self.saved = state_copy(self.policy)
+            if row["success"]:
+                self.succeeded = self.saved
+                self.succeeded_episode = int(row["episode"])
 
     def restore(self) -> bool:
-        """Loads the kept parameters into the policy; ``False`` if there are none (a
+        """Loads the last safe parameters into the policy; ``False`` if there are none (a
         checkpoint of an older safetraj, written before any safe episode)."""
         if self.saved is None:
             return False
         self.policy.load_state_dict(self.saved)
         return True
 
+    def restore_success(self) -> bool:
+        """Loads the last succeeded parameters (else the last safe ones) into the policy."""
+        if self.succeeded is None:
+            return self.restore()
+        self.policy.load_state_dict(self.succeeded)
+        return True
+
     def state_dict(self) -> dict[str, Any]:
-        return {"saved": self.saved}
+        return {
+            "saved": self.saved,
+            "succeeded": self.succeeded,
+            "succeeded_episode": self.succeeded_episode,
+        }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.saved = state_dict["saved"]
+        self.succeeded = state_dict["succeeded"]
+        self.succeeded_episode = state_dict["succeeded_episode"]
 
     def register(self, trainer: Trainer, name: str = "last_safe_policy") -> None:
         trainer.register_module(name, self)
@@ -358,20 +384,28 @@ class PolicyStepper(DefaultOptimizationStepper):
 
     A step whose gradient norm is not finite (a 50-step pathwise gradient can overflow)
     drops the gradient instead of letting ``clip_grad_norm_`` turn every parameter into NaN:
-    Adam then skips the step. Such steps are counted in ``nonfinite_grads``. What to do
-    about a step whose rollout kept no trajectory is :class:`UpdateGuard`'s business.
+    Adam then skips the step. Such steps are counted in ``nonfinite_grads``. So does a step
+    whose finite norm ``accept`` refuses (:meth:`ExplosionGuard.accept`). What to do about a
+    step whose rollout kept no trajectory is :class:`UpdateGuard`'s business.
 
     Args:
         stats: where each step's outputs go (:class:`~.metrics.UpdateStats`).
         on_step: called with each step's detached outputs (progress display).
+        accept: called with each finite gradient norm (before clipping); ``False`` drops
+            that step's gradient. ``None``: every finite gradient is used.
     """
 
     def __init__(
-        self, stats: UpdateStats, on_step: Callable[[TensorDictBase], None] | None = None
+        self,
+        stats: UpdateStats,
+        on_step: Callable[[TensorDictBase], None] | None = None,
+        *,
+        accept: Callable[[float], bool] | None = None,
     ) -> None:
         super().__init__(loss_components=["loss_objective"])
         self.stats = stats
         self.on_step = on_step
+        self.accept = accept
 
     def _compute_and_clip_grad_norm(
         self, optimizer: optim.Optimizer, clip_grad_norm: bool, clip_norm: float | None
@@ -379,7 +413,7 @@ class PolicyStepper(DefaultOptimizationStepper):
         norm = DefaultOptimizationStepper._compute_and_clip_grad_norm(
             optimizer, clip_grad_norm, clip_norm
         )
-        if not math.isfinite(norm):
+        if not math.isfinite(norm) or (self.accept is not None and not self.accept(norm)):
             for group in optimizer.param_groups:
                 for param in group["params"]:
                     param.grad = None
@@ -503,6 +537,123 @@ class UpdateGuard(TrainerHookBase):
         other ``post_optim`` hooks (they then see the undone parameters)."""
         trainer.register_op("process_optim_batch", self.before_step)
         trainer.register_op("post_optim", self.after_step)
+
+
+class ExplosionGuard(TrainerHookBase):
+    """Protects a run from updates whose gradients explode, whatever the cause.
+
+    A pathwise gradient through ``T`` imagined steps is a product of ``T`` path Jacobians;
+    where a model's paths turn steep (a kink in the data, an over-confident fit) it grows by
+    orders of magnitude within a step or two, and clipping bounds only its length: the
+    direction is then that of the one path that blew up, and the Adam steps that follow walk
+    a policy that worked away from the target (on the Panda, a policy that succeeded from
+    every evaluation start for 18 episodes succeeded from none after one such update,
+    docs/panda_model.md). Two rules, judged against the run's own recent gradients:
+
+    - **Drop** (the stepper's ``accept``): a step whose gradient norm (before clipping)
+      exceeds ``factor`` times the median of the last ``window`` accepted norms has its
+      gradient dropped (no Adam step), counted in ``exploded_steps``. Until ``min_history``
+      norms are in, every finite gradient is accepted.
+    - **Fall back** (before each step, ``process_optim_batch``): once ``patience`` steps of
+      an update exploded, the update ends with ``fallback`` (e.g.
+      :meth:`LastSafePolicy.restore_success`, the last policy the real system showed to
+      succeed), counted in ``explosion_fallbacks`` and reported to ``on_fallback``.
+
+    Checkpointed with the Trainer (the recent norms).
+
+    Args:
+        stats: the update's :class:`~.metrics.UpdateStats` (the counts are written there).
+
+    Keyword Args:
+        factor: how many times the recent median a norm must exceed to count as exploded.
+        window: accepted norms the median is taken over (across updates).
+        min_history: accepted norms needed before any norm is judged.
+        patience: exploded steps in one update before it falls back and ends.
+        fallback: restores a policy; returns whether it did (``None``: the update just ends).
+        on_fallback: called with ``(largest norm, recent median)`` when an update falls back.
+
+    Examples:
+        >>> stats = UpdateStats()
+        >>> guard = ExplosionGuard(stats, factor=100.0, min_history=3, patience=1)
+        >>> [guard.accept(norm) for norm in (0.1, 0.2, 0.1, 5.0, 50.0)]
+        [True, True, True, True, False]
+        >>> stats.exploded_steps
+        1
+        >>> guard.before_step("batch")
+        Traceback (most recent call last):
+        ...
+        StopIteration
+    """
+
+    def __init__(
+        self,
+        stats: UpdateStats,
+        *,
+        factor: float = 100.0,
+        window: int = 300,
+        min_history: int = 60,
+        patience: int = 3,
+        fallback: Callable[[], bool] | None = None,
+        on_fallback: Callable[[float, float], None] | None = None,
+    ) -> None:
+        if not factor > 1.0 or window < 1 or min_history < 1 or patience < 1:
+            raise ValueError(
+                f"ExplosionGuard: factor must be > 1 and window, min_history, patience >= 1, "
+                f"got {factor!r}, {window!r}, {min_history!r}, {patience!r}."
+            )
+        self.stats = stats
+        self.factor = float(factor)
+        self.window = window
+        self.min_history = min_history
+        self.patience = patience
+        self.fallback = fallback
+        self.on_fallback = on_fallback
+        self.norms: deque[float] = deque(maxlen=window)  # the latest accepted nonzero norms
+        self.largest = 0.0  # the largest exploded norm of the update
+
+    @property
+    def reference(self) -> float:
+        """The median of the recent accepted norms (``nan`` before ``min_history``)."""
+        if len(self.norms) < self.min_history:
+            return math.nan
+        ordered = sorted(self.norms)
+        return ordered[(len(ordered) - 1) // 2]
+
+    def accept(self, norm: float) -> bool:
+        """Whether a step's finite gradient norm is used; records it if so (a zero norm, a
+        step that kept no trajectory, is used but not recorded)."""
+        reference = self.reference
+        if not norm > self.factor * reference:  # also True while the reference is nan
+            if norm > 0:
+                self.norms.append(norm)
+            return True
+        if self.stats.exploded_steps == 0:
+            self.largest = 0.0
+        self.stats.exploded_steps += 1
+        self.largest = max(self.largest, norm)
+        return False
+
+    def before_step(self, batch: TensorDictBase) -> TensorDictBase:
+        """Ends the update (``StopIteration``) once ``patience`` of its steps exploded,
+        after the fall-back; passes ``batch`` on."""
+        if self.stats.exploded_steps < self.patience:
+            return batch
+        if self.fallback is not None and self.fallback():
+            self.stats.explosion_fallbacks += 1
+            if self.on_fallback is not None:
+                self.on_fallback(self.largest, self.reference)
+        raise StopIteration
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"norms": list(self.norms)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.norms = deque((float(n) for n in state_dict["norms"]), maxlen=self.window)
+
+    def register(self, trainer: Trainer, name: str = "explosion_guard") -> None:
+        """Register before :class:`UpdateGuard` (an update that ends here takes no step)."""
+        trainer.register_op("process_optim_batch", self.before_step)
+        trainer.register_module(name, self)
 
 
 def make_lr_schedule(optimizer: optim.Optimizer, *, decay: float, steps: int) -> LRSchedulerHook:
@@ -690,6 +841,7 @@ class PolicyEvaluation(TrainerHookBase):
 
 __all__ = [
     "EpisodeLog",
+    "ExplosionGuard",
     "GoalFeedbackLQR",
     "LastSafePolicy",
     "ModelRefit",

@@ -56,6 +56,7 @@ from torchrl_safetraj.trainers.evaluate import (
 )
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
+    ExplosionGuard,
     GoalFeedbackLQR,
     LastSafePolicy,
     ModelRefit,
@@ -364,7 +365,19 @@ class Run:
         self._eval_env = None  # the real env of the evaluation rollouts, reused
         self._video_env = None  # the same, rendering
         self._saved_at = time.monotonic()
-        stepper = PolicyStepper(stats, on_step=self._on_policy_step)
+        self.explosion_guard = None
+        if config.explosion_factor:
+            self.explosion_guard = ExplosionGuard(
+                stats,
+                factor=config.explosion_factor,
+                fallback=self._fall_back_to_success,
+                on_fallback=self._on_explosion,
+            )
+        stepper = PolicyStepper(
+            stats,
+            on_step=self._on_policy_step,
+            accept=None if self.explosion_guard is None else self.explosion_guard.accept,
+        )
         self.trainer = trainer = _RunTrainer(
             save=self._save_checkpoint,
             collector=exp.collector,
@@ -428,6 +441,8 @@ class Run:
             min_kept_fraction=config.min_kept_fraction,
             fallback=self._fall_back,
         )
+        if self.explosion_guard is not None:  # an update it ends takes no step: before the guard
+            self.explosion_guard.register(trainer)
         self.guard.register(trainer)  # after the refit's start states, before post_optim hooks
         self.selection = None
         if config.select_interval:
@@ -585,6 +600,26 @@ class Run:
         if restored and self.goal_feedback is not None:
             self.goal_feedback.apply()
         return restored
+
+    def _fall_back_to_success(self) -> bool:
+        """:meth:`LastSafePolicy.restore_success`, keeping this update's goal feedback gain."""
+        restored = self.safe_policy.restore_success()
+        if restored and self.goal_feedback is not None:
+            self.goal_feedback.apply()
+        return restored
+
+    def _on_explosion(self, largest: float, reference: float) -> None:
+        episode = self.safe_policy.succeeded_episode
+        kept = "the last safe policy" if episode is None else f"the policy of episode {episode}"
+        message = (
+            f"update before episode {self.exp.state.next_episode}: gradient norm {largest:.3g} "
+            f"is {largest / reference:.3g}x the run's recent median ({reference:.3g}); the update "
+            f"ends with {kept} (explosion_fallbacks in metrics.csv)"
+        )
+        if self.progress is not None:
+            self.progress.note(message)
+        else:
+            print(message, flush=True)
 
     def _on_update_start(self, fit_s: float) -> None:
         self.update.start()

@@ -4,8 +4,9 @@ One row per real episode (docs/train.md describes each column). Its update colum
 ``expected_return`` on, describe the policy update that produced the policy the episode ran;
 :class:`UpdateStats` accumulates them over the update's policy steps. It is the one record
 the update's hooks share: :class:`~.hooks.PolicyStepper` writes each step's loss outputs into
-it, :class:`~.hooks.UpdateGuard` reads them to undo or end, :class:`~.hooks.PolicyEvaluation`
-summarises them into the row.
+it, :class:`~.hooks.UpdateGuard` reads them to undo or end, :class:`~.hooks.ExplosionGuard`
+counts the steps whose gradient it dropped, :class:`~.hooks.PolicyEvaluation` summarises them
+into the row.
 """
 
 from __future__ import annotations
@@ -37,7 +38,10 @@ METRIC_COLUMNS = (
     "skipped_updates",
     "safe_fallbacks",
     "grad_norm",
+    "grad_norm_max",
     "nonfinite_grads",
+    "exploded_steps",
+    "explosion_fallbacks",
     "model_fit_s",
     "policy_opt_s",
     "num_data",
@@ -74,7 +78,10 @@ class UpdateStats:
         self.frac_rejected = 0.0
         self.resample_attempts = 0.0
         self.grad_norm = 0.0
+        self.grad_norm_max = 0.0
         self.nonfinite_grads = 0
+        self.exploded_steps = 0  # finite gradients dropped by the ExplosionGuard
+        self.explosion_fallbacks = 0
         self.last_num_kept = 0.0  # of the latest step's (last, re-drawn) rollout
         self.last_kept_fraction = 0.0
 
@@ -93,6 +100,7 @@ class UpdateStats:
         norm = float(out["grad_norm"])
         if math.isfinite(norm):
             self.grad_norm += norm
+            self.grad_norm_max = max(self.grad_norm_max, norm)
         else:
             self.nonfinite_grads += 1
 
@@ -106,7 +114,10 @@ class UpdateStats:
             "skipped_updates": self.skipped,
             "safe_fallbacks": self.safe_fallbacks,
             "grad_norm": self.grad_norm / max(self.steps - self.nonfinite_grads, 1),
+            "grad_norm_max": self.grad_norm_max,
             "nonfinite_grads": self.nonfinite_grads,
+            "exploded_steps": self.exploded_steps,
+            "explosion_fallbacks": self.explosion_fallbacks,
         }
 
 

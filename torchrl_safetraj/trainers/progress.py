@@ -86,6 +86,13 @@ class Progress:
             violations=self.violations,
         )
 
+    def note(self, message: str) -> None:
+        """Prints one line (above the bars, if any): an event the user should see."""
+        if self.bars:
+            tqdm.write(message)
+        else:
+            print(message, file=self.stream or sys.stdout, flush=True)
+
     def start_update(self, fit_s: float, *, steps_done: int = 0) -> None:
         """Opens the policy-step bar of one update (``steps_done`` of them already run: an
         update resumed from a checkpoint)."""

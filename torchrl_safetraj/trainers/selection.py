@@ -128,6 +128,9 @@ class BestImaginedPolicy(TrainerHookBase):
         """``post_steps``: scores the last parameters, then loads the best."""
         if not self.state.updating or not self.state.update:
             return
+        if self.stats.explosion_fallbacks:  # the ExplosionGuard restored a real success
+            self.state.update["selected_step"] = math.nan
+            return
         if self._scored_at != self.stats.steps:
             self.consider()
         if self.best is not None:
