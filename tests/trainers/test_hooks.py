@@ -19,6 +19,7 @@ from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.hooks import (
     EpisodeLog,
+    ExplosionGuard,
     GoalFeedbackLQR,
     LastSafePolicy,
     ModelRefit,
@@ -544,3 +545,62 @@ def test_goal_feedback_gain_is_left_alone_when_no_update_follows():
                            replay_buffer=None, task=task)  # fmt: skip
     hook()
     assert bool((policy.feedback.gain == 3.0).all())
+
+
+def test_explosion_guard_drops_norms_far_above_the_recent_median_only_once_it_has_a_history():
+    stats = UpdateStats()
+    guard = ExplosionGuard(stats, factor=100.0, window=4, min_history=3, patience=2)
+    # no judgement before three nonzero norms are in; a zero norm (nothing kept) is no history
+    assert all(guard.accept(n) for n in (1e6, 0.0, 0.1))
+    assert math.isnan(guard.reference) and list(guard.norms) == [1e6, 0.1]
+    assert guard.accept(0.2) and guard.reference == pytest.approx(0.2)
+    assert guard.accept(0.3) and guard.reference == pytest.approx(0.2)
+    # the window forgets the early 1e6: the median of [0.1, 0.2, 0.3, 0.4] is 0.2
+    assert guard.accept(0.4) and list(guard.norms) == [0.1, 0.2, 0.3, 0.4]
+    assert not guard.accept(21.0) and stats.exploded_steps == 1
+    assert list(guard.norms) == [0.1, 0.2, 0.3, 0.4]  # a dropped norm never joins the history
+    assert guard.accept(19.0) and stats.exploded_steps == 1
+    copy = ExplosionGuard(UpdateStats(), window=4)
+    copy.load_state_dict(guard.state_dict())
+    assert list(copy.norms) == list(guard.norms)
+
+
+def test_explosion_guard_falls_back_once_after_patience_and_ends_the_update():
+    stats, calls, events = UpdateStats(), [], []
+    guard = ExplosionGuard(
+        stats,
+        factor=10.0,
+        min_history=2,
+        patience=2,
+        fallback=lambda: calls.append(1) or True,
+        on_fallback=lambda largest, reference: events.append((largest, reference)),
+    )
+    for norm in (1.0, 1.0):
+        assert guard.accept(norm)
+    assert not guard.accept(50.0)
+    guard.before_step(TensorDict())  # one explosion: patience 2 goes on
+    assert not guard.accept(1e9)
+    with pytest.raises(StopIteration):
+        guard.before_step(TensorDict())
+    assert calls == [1] and stats.explosion_fallbacks == 1 and events == [(1e9, 1.0)]
+    stats.reset()  # the next update starts with a clean count
+    assert guard.before_step(TensorDict()) is not None and guard.accept(5.0)
+
+
+@pytest.mark.parametrize("bad", [{"factor": 1.0}, {"patience": 0}, {"window": 0}])
+def test_explosion_guard_refuses_settings_that_judge_nothing(bad):
+    with pytest.raises(ValueError, match="ExplosionGuard: factor must be > 1"):
+        ExplosionGuard(UpdateStats(), **bad)
+
+
+def test_stepper_drops_a_gradient_the_guard_refuses():
+    param = torch.nn.Parameter(torch.ones(2))
+    optimizer = torch.optim.Adam([param], lr=0.1)
+    seen = []
+    stepper = PolicyStepper(UpdateStats(), accept=lambda norm: seen.append(norm) or norm < 4.0)
+    param.grad = torch.tensor([3.0, 4.0])
+    assert stepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
+    assert param.grad is None and seen == [pytest.approx(5.0)]
+    param.grad = torch.tensor([0.0, 3.0])  # accepted, then clipped to norm 1
+    stepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
+    torch.testing.assert_close(param.grad, torch.tensor([0.0, 1.0]))

@@ -252,6 +252,49 @@ def test_each_update_hands_its_best_scored_policy_to_the_next_episode(tmp_path):
     assert selection.best_score == max(scores)
 
 
+class _SteepPaths(torch.nn.Module):
+    """TEST MOCK: drawn paths plus a steep ripple, a model whose paths blew up (each imagined
+    step stretches a perturbation about 20 times)."""
+
+    def __init__(self, paths):
+        super().__init__()
+        self.inner = paths
+
+    @property
+    def num_paths(self):
+        return self.inner.num_paths
+
+    def forward(self, observation, action, path_id):
+        ripple = 0.1 * torch.sin(200.0 * observation)
+        return self.inner(observation, action, path_id) + ripple
+
+
+def test_an_update_whose_gradients_explode_falls_back_and_is_counted(tmp_path, capsys):
+    config = tiny_config(tmp_path, safety="penalty", explosion_factor=10.0)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    guard = session.explosion_guard
+    guard.min_history, guard.patience = 2, 1  # the first update's 3 steps are the history
+    world_model, restored, handed_on = session.exp.world_model, [], []
+
+    def blow_up_the_second_update():
+        if session.exp.state.updating and session.exp.state.next_episode == 1:
+            world_model.paths = _SteepPaths(world_model.paths)
+            restored.append(session.safe_policy.saved)  # what the fall-back must restore
+
+    def policy_after_the_second_update(batch):
+        if session.exp.state.next_episode == 1:
+            handed_on.append({k: v.clone() for k, v in session.exp.policy.state_dict().items()})
+
+    session.trainer.register_op("pre_optim_steps", blow_up_the_second_update)
+    session.trainer.register_op("post_steps_log", policy_after_the_second_update)
+    rows = session.train()
+    assert [r["explosion_fallbacks"] for r in rows[1:]] == [0, 1]
+    assert [r["exploded_steps"] for r in rows[1:]] == [0, 1]
+    assert rows[2]["grad_norm_max"] > 10.0 * rows[1]["grad_norm"]  # the norm that was dropped
+    assert "the update ends with the last safe policy" in capsys.readouterr().out
+    assert all(torch.equal(restored[0][k], v) for k, v in handed_on[0].items())
+
+
 @pytest.mark.parametrize(("decay", "present"), [(1.0, False), (0.85, True)])
 def test_gradient_decay_joins_the_imagined_env_only_below_one(tmp_path, decay, present):
     config = tiny_config(tmp_path, gradient_decay=decay)
@@ -509,7 +552,7 @@ def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):
         torch.set_num_threads(before)
 
 
-@pytest.mark.parametrize(("task", "restart"), [("cartpole", True), ("panda", False)])
+@pytest.mark.parametrize(("task", "restart"), [("cartpole", True), ("panda", True)])
 def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, restart):
     model, _ = loop.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
     assert model.restart is restart
