@@ -103,7 +103,9 @@ def closed_loop(
     for _ in range(task.horizon):
         state = x.detach().requires_grad_(True)
         nxt = state + paths(state, policy(state), ids)
-        rows = [torch.autograd.grad(nxt[:, i].sum(), state, retain_graph=True)[0] for i in range(dim)]
+        rows = [
+            torch.autograd.grad(nxt[:, i].sum(), state, retain_graph=True)[0] for i in range(dim)
+        ]
         jacobian = torch.stack(rows, dim=1)
         largest = torch.maximum(largest, torch.linalg.matrix_norm(jacobian, ord=2))
         product = jacobian @ product

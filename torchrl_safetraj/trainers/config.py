@@ -137,7 +137,7 @@ class TrainConfig:
     lr: float | None = None  #: Adam learning rate at the start of every episode's K steps.
     lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
     clip_norm: float = 1.0  #: gradient-norm clipping threshold.
-    explosion_factor: float | None = None  #: guard: gradient norm / recent median to drop at; 0: off.
+    explosion_factor: float | None = None  #: guard: drop norms over this x recent median; 0: off.
     gradient_decay: float = 1.0  #: lambda in (0, 1]: gradient through k imagined steps x lambda^k.
     reward_width_start: float | None = None  #: reward width at each update's start (task's: off).
     reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
