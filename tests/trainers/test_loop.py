@@ -18,16 +18,18 @@ import warnings
 import imageio.v2 as imageio
 import pytest
 import torch
+from tensordict.nn import TensorDictModule
 from torchrl.checkpoint import Checkpoint
 from torchrl.checkpoint._checkpoint import StateDictCheckpointAdapter
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Transform
 
 import torchrl_safetraj.trainers.loop as loop
+from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.evaluate import evaluation_metrics, make_real_env
+from torchrl_safetraj.trainers.evaluate import evaluate_policy, evaluation_metrics, make_real_env
 from torchrl_safetraj.trainers.loop import Run, load_policy
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
@@ -192,6 +194,42 @@ def test_cartpole_defaults_last_task_return_is_above_every_non_holding_trajector
     is at least 25 (the best trajectory without a hold scored 24.6)."""
     last = [_policy_rows(rows)[-1]["task_return"] for rows in default_runs.values()]
     assert sum(last) / len(last) >= 25, last
+
+
+#: its initial policy of random weights (std 0.3, the old default) hit the ceiling at step 8
+PANDA_TRAP_SEED = 31
+
+
+@pytest.mark.slow
+def test_a_panda_seed_whose_old_initial_policy_hit_the_ceiling_learns_without_a_violation(
+    tmp_path,
+):
+    """Issue 30: with random initial weights seed 31's initial policy drives the arm through
+    the ceiling, and a run whose first update kept nothing fell back to it every update. The
+    defaults start from zero residuals (the arm holds still): no policy episode violates, and
+    the arm reaches from at least 90 % of the evaluation starts by policy episode 3."""
+    task = get_task("panda")
+    torch.manual_seed(PANDA_TRAP_SEED)
+    old = TensorDictModule(
+        RBFPolicy.for_task(task, init_weight_std=0.3), in_keys=["observation"], out_keys=["action"]
+    )
+    (episode,), _ = evaluate_policy(task, old, episodes=1, seed=PANDA_TRAP_SEED)
+    assert episode["violation"]
+    config = TrainConfig(
+        task="panda",
+        seed=PANDA_TRAP_SEED,
+        episodes=4,
+        wandb="disabled",
+        progress=False,
+        video=False,
+        threads=1,
+        output_dir=str(tmp_path),
+    ).resolve()
+    session = Run(config, RunDir.create(config.run_dir, config))
+    assert not session.exp.policy.weights.any()  # the initial policy acts zero
+    policy = [r for r in session.train() if r["phase"] == "policy"]
+    assert not any(r["violation"] for r in policy), policy
+    assert policy[-1]["success_rate"] >= 0.9, policy[-1]
 
 
 def test_reward_width_schedule_runs_every_update_and_ends_at_the_tasks_width(tmp_path):
