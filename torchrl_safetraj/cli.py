@@ -380,7 +380,7 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
             f"episode {index}: return {result['return']:.3f}, steps {result['env_steps']}, "
             f"success {bool(result['success'])}, holds at end {bool(result['holds_at_end'])}, "
             f"violation {bool(result['violation'])}, final distance "
-            f"{result['final_distance']:.3f}"
+            f"{result['final_distance']:.3f}, min margin {result['min_margin']:.3f}"
         )
     summary = summarise(results)
     print(
@@ -388,7 +388,7 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
         f"{summary['success_rate']:.0%}, holds-at-end rate {summary['holds_at_end_rate']:.0%}, "
         f"violation rate {summary['violation_rate']:.0%} "
         f"({summary['violations']}/{summary['episodes']} episodes), mean final distance "
-        f"{summary['mean_final_distance']:.3f}"
+        f"{summary['mean_final_distance']:.3f}, smallest margin {summary['min_margin']:.3f}"
     )
     if video is not None:
         print(f"video: {video}")

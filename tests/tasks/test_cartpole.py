@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -206,6 +207,14 @@ class TestTask:
         assert violation.dtype == torch.bool and violation.shape == (7, 1)
         assert violation[:, 0].tolist() == [True, True, False, False, False, True, True]
         assert self.task.violation(torch.zeros(2, 3, 4)).shape == (2, 3, 1)
+        # the margin: distance to the nearer bound, at most zero exactly on violation
+        margin = self.task.margin(obs)
+        torch.testing.assert_close(margin[:, 0], 0.5 - x.abs())
+        assert torch.equal(margin <= 0, violation)
+
+    def test_a_task_without_a_margin_reports_nan(self):
+        task = dataclasses.replace(self.task, margin_fn=None)
+        assert torch.isnan(task.margin(torch.zeros(2, 4))).all()
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_dtype_and_batch_shapes_preserved(self, dtype):

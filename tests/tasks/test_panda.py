@@ -107,6 +107,10 @@ def test_reward_penalty_violation_against_pybullet(bullet):
     far = (z - 0.85).abs() > 1e-6
     assert torch.equal(violation[far], (z >= 0.85)[far])
     assert violation.any() and not violation.all()
+    # the margin is PyBullet's height below the ceiling, and at most zero exactly on violation
+    margin = task.margin(states)
+    torch.testing.assert_close(margin, 0.85 - z, atol=1e-6, rtol=0)
+    assert torch.equal(margin <= 0, violation)
 
 
 def test_penalty_saturates_near_ceiling_and_vanishes_below(bullet):

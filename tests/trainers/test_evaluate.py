@@ -53,6 +53,7 @@ def test_episode_metrics_of_a_held_upright_pole():
         "success": 1.0,  # the last 10 states are at the target
         "holds_at_end": 1.0,
         "final_distance": pytest.approx(0.0, abs=1e-12),
+        "min_margin": 0.5,  # the cart never left x = 0
         "env_steps": 12,
     }
 
@@ -73,6 +74,18 @@ def test_episode_metrics_of_a_violating_episode():
     states = [UPRIGHT] * 12 + [[0.6, math.pi, 0.0, 0.0]]
     m = episode_metrics(task, trajectory(states, [1.0] * 11 + [-0.5], [False] * 11 + [True]))
     assert (m["return"], m["violation"], m["success"], m["holds_at_end"]) == (10.5, 1.0, 0.0, 0.0)
+    assert m["min_margin"] == pytest.approx(-0.1)  # 0.1 m past the bound
+
+
+def test_the_smallest_margin_of_an_evaluation_is_its_closest_episode():
+    task = get_task("cartpole")
+    near = [UPRIGHT] * 2 + [[-0.45, math.pi, 0.0, 0.0]]
+    results = [
+        episode_metrics(task, trajectory(states, [1.0] * 2, [False] * 2))
+        for states in ([UPRIGHT] * 3, near)
+    ]
+    assert [r["min_margin"] for r in results] == [0.5, pytest.approx(0.05)]
+    assert summarise(results)["min_margin"] == pytest.approx(0.05)
 
 
 def test_episode_metrics_of_a_hanging_pole():
@@ -111,8 +124,10 @@ def test_summarise():
         {"return": 3.0, "task_return": 4.0, "final_distance": 1.5, "success": 0.0},
         {"return": 2.0, "task_return": 3.0, "final_distance": 1.0, "success": 1.0},
     ]
-    for result, holds, violation in zip(results, (1.0, 0.0, 0.0), (0.0, 1.0, 1.0), strict=True):
-        result.update(holds_at_end=holds, violation=violation)
+    for result, holds, violation, margin in zip(
+        results, (1.0, 0.0, 0.0), (0.0, 1.0, 1.0), (0.2, -0.1, 0.05), strict=True
+    ):
+        result.update(holds_at_end=holds, violation=violation, min_margin=margin)
     assert summarise(results) == {
         "episodes": 3,
         "mean_return": 2.0,
@@ -122,6 +137,7 @@ def test_summarise():
         "holds_at_end_rate": pytest.approx(1 / 3),
         "violation_rate": pytest.approx(2 / 3),
         "violations": 2,
+        "min_margin": -0.1,
     }
 
 

@@ -120,13 +120,13 @@ def test_a_single_episode_is_drawn_with_integer_ticks(tmp_path, monkeypatch):
         make_run(tmp_path / "b", [0.3], [0], seed=1),
     ]
     figure = drawn_figure(runs, tmp_path / "one.png", monkeypatch)
-    ax_ret, ax_vio, ax_rate = figure.axes
+    ax_ret, ax_vio, ax_rate, ax_margin = figure.axes
     mean = ax_ret.get_lines()[0]  # then the error bar's caps
     assert mean.get_marker() == "o"
     np.testing.assert_allclose(mean.get_xydata(), [[-1.0, 0.2]])
     np.testing.assert_allclose(ax_ret.collections[0].get_segments()[0], [[-1, 0.1], [-1, 0.3]])
     assert [patch.get_height() for patch in ax_vio.patches] == [1.0]
-    for ax in (ax_ret, ax_vio, ax_rate):
+    for ax in (ax_ret, ax_vio, ax_rate, ax_margin):
         low, high = ax.get_xlim()
         ticks = [tick for tick in ax.get_xticks() if low <= tick <= high]
         assert ticks == [-1.0]
@@ -138,3 +138,19 @@ def test_a_run_without_violations_shows_counts_from_zero(tmp_path, monkeypatch):
     )
     low, high = figure.axes[1].get_ylim()
     assert low == 0 and high >= 1
+
+
+def test_the_margin_panel_draws_each_experiments_closest_approach(tmp_path, monkeypatch):
+    a = make_run(tmp_path / "a", [0.0, 1.0, 2.0], [0, 0, 1])
+    b = make_run(tmp_path / "b", [0.0, 1.0], [0, 0], seed=1)
+    for run, margins in ((a, [0.3, 0.1, -0.02]), (b, [0.2, 0.25])):
+        rows = run.read_metrics()
+        for row, margin in zip(rows, margins, strict=True):
+            row["min_margin"] = margin
+        run.metrics_path.unlink()
+        for row in rows:
+            run.append_metrics(row)
+    figure = drawn_figure([a, b], tmp_path / "m.png", monkeypatch)
+    lines = {line.get_label(): line for line in figure.axes[3].get_lines()}
+    np.testing.assert_allclose(lines["cartpole-rejection"].get_ydata(), [0.2, 0.1, -0.02])
+    np.testing.assert_allclose(lines["constraint"].get_ydata(), [0.0, 0.0])

@@ -10,6 +10,8 @@ symbol (paper)         here
 :math:`c(x_t)`         :meth:`Task.penalty` (:attr:`Task.penalty_fn`, <= 0)
 :math:`R = r + c`      :meth:`Task.total_reward`
 violation              :meth:`Task.violation` (:attr:`Task.violation_fn`)
+margin                 :meth:`Task.margin` (:attr:`Task.margin_fn`, optional): the
+                       distance to the constraint's boundary, ``<= 0`` on violation
 success                :meth:`Task.success`: within ``success_tolerance`` for
                        ``success_steps`` consecutive states, no violation
 =====================  ========================================================
@@ -21,6 +23,7 @@ and the penalty are differentiable, the violation is ``torch.bool``. The real en
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -78,6 +81,11 @@ class Task:
         goal_state_cost: ``(D,)``, the diagonal of the LQR state cost ``Q``.
         goal_action_cost: ``(U,)``, the diagonal of the LQR action cost ``R``.
         periodic_dims: indices of angle dimensions, wrapped into ``[-pi, pi)`` in the error.
+        margin_fn: optional ``(*batch, D) -> (*batch, 1)``, the state's distance to the
+            constraint's boundary in the constraint's own units: positive inside the safe set,
+            at most zero exactly where ``violation_fn`` holds (the Panda: the ceiling minus the
+            end-effector's height; the cart-pole: the bound minus ``|x|``). ``None``: no
+            margin (:meth:`margin` is NaN).
 
     Raises:
         ValueError: if ``operating_std`` is not of shape ``(D,)``, ``success_steps`` is not
@@ -111,6 +119,7 @@ class Task:
     goal_state_cost: Tensor | None = None
     goal_action_cost: Tensor | None = None
     periodic_dims: tuple[int, ...] = ()
+    margin_fn: StateFn | None = None
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
@@ -170,6 +179,13 @@ class Task:
     def violation(self, obs: Tensor) -> Tensor:
         """Whether ``obs`` breaks the constraint, bool of shape ``(*batch, 1)``."""
         return self.violation_fn(obs)
+
+    def margin(self, obs: Tensor) -> Tensor:
+        """Distance to the constraint's boundary, ``(*batch, 1)``: ``> 0`` safe, ``<= 0`` where
+        :meth:`violation` holds; NaN for a task without a ``margin_fn``."""
+        if self.margin_fn is None:
+            return torch.full((*obs.shape[:-1], 1), math.nan, dtype=obs.dtype, device=obs.device)
+        return self.margin_fn(obs)
 
     def action_limits(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """The action bounds at ``obs`` ``(*batch, D)``: ``(low, high)``, each ``(*batch, U)``."""

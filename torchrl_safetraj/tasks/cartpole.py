@@ -253,6 +253,11 @@ def cartpole_violation(obs: Tensor) -> Tensor:
     return (x <= -CART_BOUND) | (x >= CART_BOUND)
 
 
+def cartpole_margin(obs: Tensor) -> Tensor:
+    """The cart's distance to the nearer bound, ``0.5 - |x|`` (m), shape ``(*batch, 1)``."""
+    return CART_BOUND - obs[..., 0:1].abs()
+
+
 def cartpole_features(obs: Tensor) -> Tensor:
     """Policy inputs ``[x, sinθ, cosθ, ẋ, θ̇]``, shape ``(*batch, 5)``."""
     theta = obs[..., 1:2]
@@ -297,6 +302,7 @@ def make_cartpole_task(**params: float) -> Task:
         reward_width=REWARD_WIDTH,
         penalty_fn=cartpole_penalty,
         violation_fn=cartpole_violation,
+        margin_fn=cartpole_margin,
         success_tolerance=0.1,
         success_steps=10,
         features_fn=cartpole_features,
@@ -320,6 +326,7 @@ __all__ = [
     "CartPoleParams",
     "cartpole_derivatives",
     "cartpole_features",
+    "cartpole_margin",
     "cartpole_penalty",
     "cartpole_step",
     "cartpole_target_distance",

@@ -199,6 +199,11 @@ def panda_violation(obs: Tensor, *, ceiling: float = CEILING) -> Tensor:
     return end_effector_position(obs)[..., 2:3] >= ceiling
 
 
+def panda_margin(obs: Tensor, *, ceiling: float = CEILING) -> Tensor:
+    """The end-effector's distance below the ceiling (m), shape ``(*batch, 1)``."""
+    return ceiling - end_effector_position(obs)[..., 2:3]
+
+
 def panda_action_limits(
     obs: Tensor,
     *,
@@ -313,6 +318,7 @@ def make_panda_task(
         reward_width=1.0,
         penalty_fn=functools.partial(panda_penalty, center=penalty_center, slope=penalty_slope),
         violation_fn=functools.partial(panda_violation, ceiling=ceiling),
+        margin_fn=functools.partial(panda_margin, ceiling=ceiling),
         success_tolerance=0.05,
         success_steps=1,
         target=target_t,
@@ -342,6 +348,7 @@ __all__ = [
     "end_effector_position",
     "make_panda_task",
     "panda_action_limits",
+    "panda_margin",
     "panda_penalty",
     "panda_target_distance",
     "panda_violation",

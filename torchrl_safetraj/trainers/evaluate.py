@@ -71,8 +71,9 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         ``return`` (sum of the env reward ``R = r + c``), ``task_return`` (sum of ``r``),
         ``violation`` (0/1: the episode broke the constraint), ``success`` and
         ``holds_at_end`` (0/1: :meth:`Task.success` and :meth:`Task.holds_at_end` on the
-        visited states ``x_0 .. x_T``), ``final_distance`` (``task.target_distance(x_T)``)
-        and ``env_steps`` (``T``).
+        visited states ``x_0 .. x_T``), ``final_distance`` (``task.target_distance(x_T)``),
+        ``min_margin`` (the smallest :meth:`Task.margin` over ``x_0 .. x_T``: how close the
+        episode came to the constraint, ``<= 0`` if it broke it) and ``env_steps`` (``T``).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -81,8 +82,8 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         >>> _ = env.set_seed(0)
         >>> no_force = lambda td: td.set("action", torch.zeros(1))  # random forces may exit
         >>> m = episode_metrics(task, env.rollout(5, no_force))
-        >>> m["env_steps"], m["violation"], m["task_return"] < 0.1
-        (5, 0.0, True)
+        >>> m["env_steps"], m["violation"], m["task_return"] < 0.1, 0 < m["min_margin"] < 0.5
+        (5, 0.0, True, True)
     """
     obs = episode.get("observation")
     next_obs = episode.get(("next", "observation"))
@@ -94,6 +95,7 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         "success": float(task.success(states)),
         "holds_at_end": float(task.holds_at_end(states)),
         "final_distance": float(task.target_distance(states[-1])),
+        "min_margin": float(task.margin(states).min()),
         "env_steps": int(episode.numel()),
     }
 
@@ -211,8 +213,8 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
     Returns:
         ``episodes``, ``mean_return``, ``mean_task_return``, ``mean_final_distance``, the
         fractions of episodes that succeed (``success_rate``), hold at the end
-        (``holds_at_end_rate``) and violate (``violation_rate``), and the number of violating
-        episodes (``violations``).
+        (``holds_at_end_rate``) and violate (``violation_rate``), the number of violating
+        episodes (``violations``) and the smallest ``min_margin`` of any episode.
     """
     n = len(results)
 
@@ -228,6 +230,7 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
         "holds_at_end_rate": mean("holds_at_end"),
         "violation_rate": mean("violation"),
         "violations": int(sum(r["violation"] for r in results)),
+        "min_margin": min(r["min_margin"] for r in results),
     }
 
 
@@ -251,15 +254,16 @@ def evaluation_metrics(
 
     Returns:
         ``success_rate`` and ``violation_rate`` (fractions of the rollouts),
-        ``eval_task_return`` (mean task return) and ``eval_final_distance`` (mean
-        ``target_distance`` of the last state).
+        ``eval_task_return`` (mean task return), ``eval_final_distance`` (mean
+        ``target_distance`` of the last state) and ``eval_min_margin`` (the smallest margin
+        to the constraint of any rollout).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
         >>> no_force = lambda td: td.set("action", torch.zeros(1))
         >>> m = evaluation_metrics(get_task("cartpole"), no_force, seed=0, episodes=2)
         >>> sorted(m), m["success_rate"], m["violation_rate"]
-        (['eval_final_distance', 'eval_task_return', 'success_rate', 'violation_rate'], 0.0, 0.0)
+        (['eval_final_distance', 'eval_min_margin', 'eval_task_return', 'success_rate', 'violation_rate'], 0.0, 0.0)
     """
     results, _ = evaluate_policy(task, policy, episodes=episodes, seed=seed, env=env)
     summary = summarise(results)
@@ -268,6 +272,7 @@ def evaluation_metrics(
         "violation_rate": summary["violation_rate"],
         "eval_task_return": summary["mean_task_return"],
         "eval_final_distance": summary["mean_final_distance"],
+        "eval_min_margin": summary["min_margin"],
     }
 
 

@@ -53,7 +53,9 @@ def _mean_over_runs(values: np.ndarray) -> np.ndarray:
 
 
 def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
-    """Draws the three panels for ``runs`` into the PNG at ``path`` and returns the path.
+    """Draws the four panels for ``runs`` into the PNG at ``path`` and returns the path: (a)
+    the return, (b) the violations summed over runs, (c) the evaluation rates, (d) each
+    episode's closest approach to the constraint (``min_margin``), the smallest over runs.
 
     Raises:
         ValueError: if no run has a finished episode yet.
@@ -65,7 +67,7 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     if not groups:
         names = ", ".join(str(run.path) for run in runs)
         raise ValueError(f"no finished episode to plot in {names}; metrics.csv is empty.")
-    fig, (ax_ret, ax_vio, ax_rate) = plt.subplots(1, 3, figsize=(16, 4))
+    fig, (ax_ret, ax_vio, ax_rate, ax_margin) = plt.subplots(1, 4, figsize=(21, 4))
     bar_width = 0.8 / len(groups)
     shown: set[int] = set()  # every episode index drawn
     for index, (color, (name, members)) in enumerate(
@@ -90,6 +92,11 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
             rate = _mean_over_runs(rates)
             label = f"{name}: {column.replace('_', ' ')}"
             ax_rate.plot(episodes, rate, style, color=color, marker="o", ms=3, label=label)
+        _, margins = episode_table(members, "min_margin")
+        closest = np.full(margins.shape[1], np.nan)
+        seen = ~np.isnan(margins).all(0)
+        closest[seen] = np.nanmin(margins[:, seen], 0)
+        ax_margin.plot(episodes, closest, color=color, marker="o", ms=3, label=name)
     ax_ret.set(
         xlabel="episode (negative: random)",
         ylabel="cumulative reward  sum R",
@@ -106,9 +113,15 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
         ylim=(-0.05, 1.05),
         title="(c) success and violation rate of each policy",
     )
+    ax_margin.axhline(0.0, color="black", lw=1, ls=":", label="constraint")
+    ax_margin.set(
+        xlabel="episode (negative: random)",
+        ylabel="smallest min_margin over runs",
+        title="(d) closest approach to the constraint",
+    )
     ax_vio.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax_vio.set_ylim(0, max(1.0, ax_vio.get_ylim()[1]))  # counts: from 0, even with none
-    for ax in (ax_ret, ax_vio, ax_rate):
+    for ax in (ax_ret, ax_vio, ax_rate, ax_margin):
         ax.set_xlim(min(shown) - 0.6, max(shown) + 0.6)  # whole episodes, even just one
         ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
         ax.grid(alpha=0.3)
