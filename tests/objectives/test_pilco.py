@@ -6,6 +6,8 @@ trajectories violate ``|x| >= 0.5`` (and when) is known in advance.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -321,3 +323,22 @@ def test_imagined_returns_score_one_rollout_without_redrawing(make_linear_gp, bo
     draws = gp_all_out.draws
     _, kept = loss.imagined_returns()
     assert not kept.any() and gp_all_out.draws - draws == 1  # the reset's draw, no redraw
+
+
+def test_margin_q05_is_the_5_percent_quantile_of_the_trajectories_closest_approach(
+    make_linear_gp, box_task
+):
+    """Pure drifts: path ``i`` sits at ``x_t = d_i t``, so its smallest margin ``0.5 - |x|``
+    over ``t = 1 .. T`` is ``0.5 - |d_i| T``: 0.5, 0.3, 0.4 and 0.1 here, whose 5 % quantile
+    (linear interpolation) is ``0.1 + 0.15 * 0.2``. A task without a margin has no entry."""
+    gp = make_linear_gp([drift(0.0, 0.01, -0.005, 0.02)], dynamics=False)
+    task = dataclasses.replace(box_task, margin_fn=lambda obs: 0.5 - obs[..., :1].abs())
+    out = PILCOLoss(make_actor(), make_env(gp, task), horizon=T, mode="rejection")(
+        start(torch.zeros(4, 2, dtype=F64))
+    )
+    assert float(out["num_kept"]) == 4.0
+    torch.testing.assert_close(out["margin_q05"], torch.tensor(0.13, dtype=F64))
+    out = PILCOLoss(make_actor(), make_env(gp, box_task), horizon=T, mode="rejection")(
+        start(torch.zeros(4, 2, dtype=F64))
+    )
+    assert "margin_q05" not in out.keys()

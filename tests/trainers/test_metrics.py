@@ -11,15 +11,25 @@ from tensordict import TensorDict
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UPDATE_COLUMNS, UpdateStats
 
 
-def loss_out(expected: float, kept: float, rejected: float, attempts: float, norm: float):
+def loss_out(
+    expected: float,
+    kept: float,
+    rejected: float,
+    attempts: float,
+    norm: float,
+    margin: float | None = None,
+):
     """The loss outputs of one policy step, as PolicyStepper records them."""
-    return TensorDict(
+    out = TensorDict(
         expected_return=torch.tensor(expected),
         num_kept=torch.tensor(kept),
         frac_rejected=torch.tensor(rejected),
         resample_attempts=torch.tensor(attempts),
         grad_norm=torch.tensor(norm),
     )
+    if margin is not None:
+        out["margin_q05"] = torch.tensor(margin)
+    return out
 
 
 def test_update_stats_summary():
@@ -27,12 +37,13 @@ def test_update_stats_summary():
     stats.add(loss_out(1.0, kept=3, rejected=0.25, attempts=0, norm=2.0))
     stats.add(loss_out(0.0, kept=0, rejected=1.0, attempts=10, norm=0.0))
     assert (stats.last_num_kept, stats.last_kept_fraction) == (0.0, 0.0)
-    stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0))
+    stats.add(loss_out(2.0, kept=4, rejected=0.0, attempts=1, norm=4.0, margin=0.25))
     assert (stats.last_num_kept, stats.last_kept_fraction) == (4.0, 1.0)
     summary = stats.summary()
     assert summary == {
         "expected_return": 2.0,  # the last step that kept a trajectory
         "frac_rejected": pytest.approx(1.25 / 3),
+        "imagined_margin_q05": 0.25,  # the last step's rollout
         "resample_attempts": 11.0,
         "skipped_updates": 1,
         "safe_fallbacks": 0,

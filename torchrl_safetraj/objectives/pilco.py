@@ -100,8 +100,10 @@ class PILCOLoss(LossModule):
 
     Returns a TensorDict (batch size ``[]``), float entries in the env's dtype:
     ``loss_objective`` (``-expected_return``), ``expected_return`` (detached),
-    ``frac_rejected`` (of the last rollout), ``resample_attempts`` (redraws made) and
-    ``num_kept``. When every attempt is rejected the update is skipped: ``num_kept`` is 0,
+    ``frac_rejected`` (of the last rollout), ``resample_attempts`` (redraws made),
+    ``num_kept`` and, for a task with a ``margin_fn``, ``margin_q05``: the 5 % quantile over
+    the last rollout's ``P`` trajectories, kept or not, of each trajectory's smallest
+    :meth:`Task.margin` (how close the model expects the policy to go to the constraint). When every attempt is rejected the update is skipped: ``num_kept`` is 0,
     ``loss_objective`` is a zero leaf (so ``backward`` works and leaves every actor
     gradient at ``None``) and a ``RuntimeWarning`` is issued. The loss is never NaN.
 
@@ -130,7 +132,7 @@ class PILCOLoss(LossModule):
         >>> out = loss()
         >>> out["loss_objective"].backward()
         >>> sorted(out.keys())
-        ['expected_return', 'frac_rejected', 'loss_objective', 'num_kept', 'resample_attempts']
+        ['expected_return', 'frac_rejected', 'loss_objective', 'margin_q05', 'num_kept', 'resample_attempts']
         >>> policy.weights.grad.shape
         torch.Size([1, 10])
     """
@@ -197,13 +199,12 @@ class PILCOLoss(LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        return [
-            "loss_objective",
-            "expected_return",
-            "frac_rejected",
-            "resample_attempts",
-            "num_kept",
-        ]
+        keys = ["loss_objective", "expected_return", "frac_rejected", "resample_attempts"]
+        return [*keys, "num_kept", *(["margin_q05"] if self._has_margin else [])]
+
+    @property
+    def _has_margin(self) -> bool:
+        return self._base_env.task.margin_fn is not None
 
     def _start(self, tensordict: TensorDictBase | None) -> TensorDict:
         P, D = self._base_env.num_paths, self._base_env.task.obs_dim
@@ -272,12 +273,25 @@ class PILCOLoss(LossModule):
             ``returns`` ``(P,)`` in the env's dtype and ``kept`` ``(P,)`` bool (all ``True``
             outside mode ``"rejection"``).
         """
+        returns, kept, _ = self._imagine(tensordict)
+        return returns, kept
+
+    def _imagine(
+        self, tensordict: TensorDictBase | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`imagined_returns` and each trajectory's smallest margin ``(P,)``
+        (detached; ``None`` for a task without a margin)."""
         rollout = self._rollout(self._start(tensordict))
-        return self._returns(rollout), self._kept(rollout)
+        margins = None
+        if self._has_margin:
+            with torch.no_grad():
+                states = rollout.get(("next", self.tensor_keys.observation))
+                margins = self._base_env.task.margin(states).amin(dim=(-2, -1))
+        return self._returns(rollout), self._kept(rollout), margins
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         base = self._base_env
-        returns, kept = self.imagined_returns(tensordict)
+        returns, kept, margins = self._imagine(tensordict)
         attempts = 0
         # rejection mode: one host sync per rollout, not per step
         while self.mode == "rejection" and attempts < self.max_resample_attempts:
@@ -287,7 +301,7 @@ class PILCOLoss(LossModule):
             # a reset redraws the paths itself, or picks other functions of a pool
             if not base.resample_on_reset and base.pool_size == base.num_paths:
                 base.resample()
-            returns, kept = self.imagined_returns(None)
+            returns, kept, margins = self._imagine(None)
         dtype = returns.dtype
         num_kept = kept.sum()
         skipped = self.mode == "rejection" and not bool(kept.any())
@@ -303,7 +317,7 @@ class PILCOLoss(LossModule):
         else:
             expected_return = torch.where(kept, returns, 0.0).sum() / num_kept
             loss = -expected_return
-        return TensorDict(
+        out = TensorDict(
             loss_objective=loss,
             expected_return=expected_return.detach(),
             frac_rejected=1.0 - num_kept.to(dtype) / kept.numel(),
@@ -311,6 +325,9 @@ class PILCOLoss(LossModule):
             num_kept=num_kept.to(dtype),
             batch_size=[],
         )
+        if margins is not None:
+            out.set("margin_q05", torch.quantile(margins, 0.05))
+        return out
 
 
 __all__ = ["PILCOLoss"]

@@ -36,6 +36,7 @@ METRIC_COLUMNS = (
     "eval_final_distance",
     "eval_min_margin",
     "frac_rejected",
+    "imagined_margin_q05",
     "resample_attempts",
     "skipped_updates",
     "safe_fallbacks",
@@ -86,16 +87,20 @@ class UpdateStats:
         self.explosion_fallbacks = 0
         self.last_num_kept = 0.0  # of the latest step's (last, re-drawn) rollout
         self.last_kept_fraction = 0.0
+        self.margin_q05 = math.nan  # of the latest step's rollout
 
     def add(self, out: TensorDictBase) -> None:
         """Records one step's loss outputs (``num_kept``, ``frac_rejected``,
-        ``expected_return``, ``resample_attempts``, ``grad_norm``)."""
+        ``expected_return``, ``resample_attempts``, ``grad_norm``, and ``margin_q05`` if
+        the loss gives one)."""
         self.steps += 1
         kept = float(out["num_kept"])
         self.skipped += kept == 0
         if kept > 0:
             self.expected_return = float(out["expected_return"])
         self.last_num_kept = kept
+        if "margin_q05" in out.keys():
+            self.margin_q05 = float(out["margin_q05"])
         self.last_kept_fraction = 1.0 - float(out["frac_rejected"])
         self.frac_rejected += float(out["frac_rejected"])
         self.resample_attempts += float(out["resample_attempts"])
@@ -112,6 +117,7 @@ class UpdateStats:
         return {
             "expected_return": self.expected_return,
             "frac_rejected": self.frac_rejected / n,
+            "imagined_margin_q05": self.margin_q05,
             "resample_attempts": self.resample_attempts,
             "skipped_updates": self.skipped,
             "safe_fallbacks": self.safe_fallbacks,
