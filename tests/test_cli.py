@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 import torchrl_safetraj.trainers.loop as loop
 from torchrl_safetraj.cli import main, make_parser, prepare_train
+from torchrl_safetraj.safety import clopper_pearson_upper
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
@@ -102,8 +104,35 @@ def test_evaluate_prints_return_success_and_the_rates(tiny_run, tmp_path):
     summary = lines[2]
     assert "mean return" in summary and "success rate" in summary
     assert "holds-at-end rate" in summary and "violation rate" in summary
-    assert "/2 episodes), mean final distance " in summary
+    assert "/2 episodes), mean final distance " in summary and ", smallest margin " in summary
+    assert "min margin" in lines[0]
     assert video.stat().st_size > 0
+
+
+def test_certify_prints_the_bound_and_saves_the_report(tiny_run):
+    result = safetraj("certify", str(tiny_run.path), "--rollouts", "40", "--confidence", "0.9")
+    assert result.returncode == 0, result.stderr
+    assert "of 40 imagined trajectories violate" in result.stdout
+    assert "at confidence 0.9" in result.stdout and "first violations by step: " in result.stdout
+    report = json.loads((tiny_run.path / "certificate.json").read_text())
+    assert report["rollouts"] == 40 and report["confidence"] == 0.9
+    assert len(report["first_violation_steps"]) == tiny_run.read_config().horizon
+    assert sum(report["first_violation_steps"]) == report["violations"]
+    k = report["violations"]
+    assert report["bound"] == pytest.approx(clopper_pearson_upper(k, 40, 0.9))
+    assert set(report["margin_quantiles"]) == {"0.01", "0.05", "0.5"}
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (("--rollouts", "0"), "--rollouts must be an integer >= 1, got 0"),
+        (("--confidence", "1.5"), r"--confidence must lie in \(0, 1\), got 1.5"),
+    ],
+)
+def test_certify_refuses_bad_settings(tiny_run, args, match):
+    result = safetraj("certify", str(tiny_run.path), *args)
+    assert result.returncode == 2 and re.search(match, result.stderr)
 
 
 def test_plot_several_runs(tiny_run, tmp_path):

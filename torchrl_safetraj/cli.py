@@ -177,6 +177,32 @@ def _add_evaluate(commands) -> None:
     )
 
 
+def _add_certify(commands) -> None:
+    certify = commands.add_parser(
+        "certify",
+        help="bound the violation probability of a run's policy on its world model",
+        description="Rolls the policy of RUN_DIR's last checkpoint out on freshly drawn paths "
+        "of the run's last world model (N imagined trajectories from the task's p(x0), never "
+        "the paths its update optimised on), counts the k that violate, and prints the "
+        "one-sided Clopper-Pearson upper bound on the model's violation probability, the "
+        "first-violation steps and the trajectories' smallest margins; saved as "
+        "RUN_DIR/certificate.json.",
+    )
+    certify.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a run folder")
+    certify.add_argument(
+        "--rollouts", type=int, default=1000, help="N, imagined trajectories (default: 1000)"
+    )
+    certify.add_argument(
+        "--confidence",
+        type=float,
+        default=0.95,
+        help="1 - delta, the confidence of the bound, in (0, 1) (default: 0.95)",
+    )
+    certify.add_argument(
+        "--seed", type=int, default=0, help="seed of the paths and start states (default: 0)"
+    )
+
+
 def _add_plot(commands) -> None:
     plot = commands.add_parser(
         "plot",
@@ -394,6 +420,46 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
         print(f"video: {video}")
 
 
+def _certify(args: argparse.Namespace) -> Callable[[], int]:
+    if args.rollouts < 1:
+        raise ValueError(f"--rollouts must be an integer >= 1, got {args.rollouts}.")
+    if not 0.0 < args.confidence < 1.0:
+        raise ValueError(f"--confidence must lie in (0, 1), got {args.confidence}.")
+    run = RunDir.open(args.run_dir)
+    config = run.read_config()
+    import torch
+
+    from torchrl_safetraj.safety import SafetyCertificate
+    from torchrl_safetraj.trainers.loop import load_model, load_policy
+
+    task, actor = load_policy(config, run)
+    model = load_model(config, run)
+
+    def execute() -> int:
+        torch.manual_seed(args.seed)
+        dtype = getattr(torch, config.dtype)
+        sample_kwargs = {"num_features": config.num_features} if config.world_model == "gp" else {}
+        certificate = SafetyCertificate(
+            model,
+            task,
+            rollouts=args.rollouts,
+            confidence=args.confidence,
+            horizon=config.horizon,
+            dtype=dtype,
+            sample_kwargs=sample_kwargs,
+        )(actor)
+        print(f"{run.path}: {certificate.summary()}")
+        steps = ", ".join(
+            f"{t}: {n}" for t, n in enumerate(certificate.first_violation_steps, 1) if n
+        )
+        print(f"first violations by step: {steps or 'none'}")
+        report = {"seed": args.seed, "world_model": config.world_model, **certificate.to_dict()}
+        print(f"report: {run.save_report('certificate', report)}")
+        return 0
+
+    return execute
+
+
 def _plot(args: argparse.Namespace) -> Callable[[], int]:
     runs, default_output = sweep.open_runs(args.run_dirs)  # a sweep folder: its runs
     output = default_output if args.output is None else args.output
@@ -417,6 +483,7 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
 COMMANDS = {
     "train": (_add_train, _train),
     "evaluate": (_add_evaluate, _evaluate),
+    "certify": (_add_certify, _certify),
     "plot": (_add_plot, _plot),
     "sweep": (sweep.add_sweep_command, sweep.prepare_sweep),
 }

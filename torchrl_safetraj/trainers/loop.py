@@ -226,6 +226,25 @@ def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModul
     return task, actor
 
 
+def load_model(config: TrainConfig, run: RunDir) -> GPDynamics | EnsembleDynamics:
+    """The dynamics model of ``run``'s last (whole) checkpoint: the one the last policy
+    update used.
+
+    Raises:
+        ValueError: if the checkpoint has no model that fits the config.
+    """
+    model, _ = make_world_model(config, get_task(config.task))
+    path = run.latest_checkpoint()
+    name = f"trainer_module.{config.world_model}"
+    try:
+        Checkpoint(**{name: model}).load(path, components=[name])
+    except Exception as err:  # a foreign or damaged checkpoint
+        raise ValueError(
+            f"cannot load the {config.world_model} model of {run.path}: {err}"
+        ) from None
+    return model
+
+
 def run_threads(threads: int | None) -> int:
     """The torch thread count of a run: ``threads``; if ``None``, ``$OMP_NUM_THREADS`` when
     set (a Ray worker's share, say), else every core this process may run on."""
@@ -714,6 +733,7 @@ __all__ = [
     "UpdateProgress",
     "run_threads",
     "build",
+    "load_model",
     "load_policy",
     "make_actor",
     "make_world_model",
