@@ -543,12 +543,11 @@ class ExplosionGuard(TrainerHookBase):
     """Protects a run from updates whose gradients explode, whatever the cause.
 
     A pathwise gradient through ``T`` imagined steps is a product of ``T`` path Jacobians;
-    where a model's paths turn steep (a kink in the data, an over-confident fit) it grows by
-    orders of magnitude within a step or two, and clipping bounds only its length: the
-    direction is then that of the one path that blew up, and the Adam steps that follow walk
-    a policy that worked away from the target (on the Panda, a policy that succeeded from
-    every evaluation start for 18 episodes succeeded from none after one such update,
-    docs/panda_model.md). Two rules, judged against the run's own recent gradients:
+    where a model's paths turn steep (a kink in the data, a drifted fit) it grows by orders
+    of magnitude within a step or two, and clipping bounds only its length: the direction is
+    then that of the one path that blew up, and the Adam steps that follow walk a policy that
+    worked away from the target (docs/panda_model.md#late-collapse). Two rules, judged against
+    the run's own recent gradients:
 
     - **Drop** (the stepper's ``accept``): a step whose gradient norm (before clipping)
       exceeds ``factor`` times the median of the last ``window`` accepted norms has its
