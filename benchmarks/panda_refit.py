@@ -44,7 +44,6 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_safetraj.models import GPDynamics
 from torchrl_safetraj.models.gp import _linear, _raw, _standardisation
 from torchrl_safetraj.modules import RBFPolicy
-from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.loop import make_actor, make_world_model
@@ -56,7 +55,7 @@ DATA_KEYS = ("observation", "action", ("next", "observation"))
 def load_run(run_path: Path) -> tuple[Task, GPDynamics, RBFPolicy, object]:
     """The task, fitted GP, policy and transitions of a run folder's newest checkpoint."""
     config = TrainConfig(**yaml.safe_load((run_path / "config.yaml").read_text())).resolve()
-    task = get_task(config.task)
+    task = config.make_task()
     gp, _ = make_world_model(config, task)
     policy, actor = make_actor(config, task)
     checkpoint = RunDir.open(run_path).latest_checkpoint()

@@ -183,13 +183,33 @@ def test_bad_inputs_raise_clear_errors(env):
         PandaReachEnv(obs_noise_std=-1.0)
 
 
-def test_custom_task_moves_the_ceiling():
-    low_ceiling = PandaReachEnv(task=make_panda_task(ceiling=0.5))
+@pytest.mark.parametrize("how", ["task", "ceiling"])
+def test_custom_task_moves_the_ceiling(how):
+    given = {"task": make_panda_task(ceiling=0.5)} if how == "task" else {"ceiling": 0.5}
+    low_ceiling = PandaReachEnv(**given)
+    assert low_ceiling.task.ceiling == 0.5
     _, info = low_ceiling.reset(options={"state": READY})
     assert not info["violation"]  # the ready pose's end-effector is at z = 0.485
     _, _, terminated, _, info = low_ceiling.step(np.clip(UP_POSE - READY[:7], -0.15, 0.15))
     assert terminated and info["ee_position"][2] >= 0.5
     low_ceiling.close()
+
+
+def test_a_task_and_a_ceiling_together_are_refused():
+    with pytest.raises(ValueError, match="give a task or a ceiling, not both"):
+        PandaReachEnv(task=make_panda_task(ceiling=0.5), ceiling=0.6)
+
+
+def test_the_real_env_scores_with_the_runs_task():
+    """make_real_env hands the gymnasium env the task itself: a moved ceiling ends the real
+    episodes where the imagined ones count a violation."""
+    from torchrl_safetraj.tasks import get_task
+    from torchrl_safetraj.trainers.evaluate import make_real_env
+
+    task = get_task("panda", ceiling=0.55)
+    env = make_real_env(task)
+    assert env.base_env._env.unwrapped.task is task
+    env.close()
 
 
 def test_the_task_action_limits_keep_the_wrist_off_its_stop(env):

@@ -103,6 +103,8 @@ def test_names_and_paths():
         ({"gradient_decay": 0.0}, r"gradient_decay must be a number in \(0, 1\], got 0.0"),
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
         ({"explosion_factor": 0.5}, r"explosion_factor must be 0 \(no guard\) or a number > 1"),
+        ({"ceiling": 0.6}, r"ceiling is an option of the panda task only .* task 'cartpole'"),
+        ({"task": "panda", "ceiling": -0.1}, r"ceiling must be a positive number of metres"),
         ({"policy_lengthscale": 0.0}, r"policy_lengthscale must be a positive number, got 0.0"),
         ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),
         ({"world_model": "mlp"}, r"unknown world_model 'mlp'; choose one of: gp, ensemble"),
@@ -139,3 +141,13 @@ def test_every_field_has_one_line_of_doc():
     docs = field_docs()
     assert set(docs) == {f.name for f in dataclasses.fields(TrainConfig)}
     assert all(docs.values())
+
+
+def test_a_ceiling_reaches_the_task_the_run_trains_on():
+    cfg = TrainConfig(task="panda", ceiling=0.6).resolve()
+    assert cfg.task_options() == {"ceiling": 0.6}
+    task = cfg.make_task()
+    assert task.ceiling == 0.6
+    ready = task.init_mean.double()  # the end-effector at 0.485 m: 0.115 m below the ceiling
+    assert task.margin(ready).item() == pytest.approx(0.6 - 0.4853, abs=1e-4)
+    assert TrainConfig(task="panda").resolve().make_task().ceiling == 0.85

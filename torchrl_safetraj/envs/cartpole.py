@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.tasks.cartpole import (
     CART_BOUND,
     DT,
@@ -57,6 +58,8 @@ class CartPoleSwingUpEnv(gym.Env):
             "real" system in a transfer test.
         obs_noise_std: standard deviation of i.i.d. Gaussian noise added to each observation.
         include_penalty: the reward is ``r + c`` if ``True``, else the task reward ``r`` only.
+        task: the task to score with (its reward, penalty, constraint, start distribution and
+            horizon); default :func:`make_cartpole_task` with this ``pole_length``.
         render_mode: ``None`` or ``"rgb_array"`` (400x300 RGB frames).
 
     Raises:
@@ -84,6 +87,7 @@ class CartPoleSwingUpEnv(gym.Env):
         gravity: float = CartPoleParams.gravity,
         obs_noise_std: float = 0.0,
         include_penalty: bool = True,
+        task: Task | None = None,
         render_mode: str | None = None,
     ) -> None:
         self.params = CartPoleParams(
@@ -97,7 +101,7 @@ class CartPoleSwingUpEnv(gym.Env):
             raise ValueError(f"obs_noise_std must be a non-negative number, got {obs_noise_std!r}.")
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"Unsupported render_mode {render_mode!r}; use None or 'rgb_array'.")
-        self.task = make_cartpole_task(pole_length=pole_length)
+        self.task = make_cartpole_task(pole_length=pole_length) if task is None else task
         self.obs_noise_std = float(obs_noise_std)
         self.include_penalty = bool(include_penalty)
         self.render_mode = render_mode

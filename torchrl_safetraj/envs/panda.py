@@ -67,7 +67,9 @@ class PandaReachEnv(gym.Env):
         substeps: physics steps per 0.24 s control step (the physics step is ``dt / substeps``).
         obs_noise_std: standard deviation of additive Gaussian observation noise.
         include_penalty: add the ceiling penalty to the reward.
-        task: the task to score with; default :func:`make_panda_task` ``()``.
+        task: the task to score with; default :func:`make_panda_task` ``(ceiling=ceiling)``.
+        ceiling: the ceiling's height in m above the robot base, for the default task
+            (default: the paper's 0.85); give it or ``task``, not both.
         render_mode: ``None`` or ``"rgb_array"`` (TinyRenderer, ``RENDER_SIZE`` frames).
 
     Raises:
@@ -97,8 +99,14 @@ class PandaReachEnv(gym.Env):
         obs_noise_std: float = 0.0,
         include_penalty: bool = True,
         task: PandaTask | None = None,
+        ceiling: float | None = None,
         render_mode: str | None = None,
     ) -> None:
+        if task is not None and ceiling is not None:
+            raise ValueError(
+                f"give a task or a ceiling, not both: the task's ceiling is {task.ceiling}, and "
+                f"ceiling={ceiling!r} would contradict it; use make_panda_task(ceiling=...)."
+            )
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
@@ -108,7 +116,9 @@ class PandaReachEnv(gym.Env):
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}.")
         if not (np.isfinite(obs_noise_std) and obs_noise_std >= 0):
             raise ValueError(f"obs_noise_std must be a non-negative number, got {obs_noise_std!r}.")
-        self.task = make_panda_task() if task is None else task
+        if task is None:
+            task = make_panda_task() if ceiling is None else make_panda_task(ceiling=ceiling)
+        self.task = task
         self.render_mode = render_mode
         self.include_penalty = include_penalty
         self.obs_noise_std = float(obs_noise_std)

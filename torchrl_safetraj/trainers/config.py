@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
-from torchrl_safetraj.tasks import TASKS, get_task
+from torchrl_safetraj.tasks import TASKS, Task, get_task
 
 SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -105,6 +105,7 @@ class TrainConfig:
 
     # -- what to run -------------------------------------------------------------------
     task: str = "cartpole"  #: task name: "cartpole" or "panda".
+    ceiling: float | None = None  #: panda only: ceiling height (m) above the robot base.
     safety: str = "rejection"  #: "rejection" (penalty + rejection), "penalty" or "none".
     seed: int = 0  #: seed of torch, numpy and the real env.
     episodes: int | None = None  #: E, real episodes run with the learned policy.
@@ -151,6 +152,14 @@ class TrainConfig:
     logger: str = "wandb"  #: "wandb" (in the --wandb mode), "tensorboard" or "csv".
     threads: int | None = None  #: torch threads (default: $OMP_NUM_THREADS, else all cores).
     checkpoint_interval: float = 180.0  #: seconds between checkpoints inside a policy update.
+
+    def task_options(self) -> dict[str, Any]:
+        """The task factory's keyword arguments this config sets (``get_task(task, **...)``)."""
+        return {} if self.ceiling is None else {"ceiling": self.ceiling}
+
+    def make_task(self) -> Task:
+        """The task this config trains on: ``get_task(self.task, **self.task_options())``."""
+        return get_task(self.task, **self.task_options())
 
     @property
     def experiment(self) -> str:
@@ -215,6 +224,17 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
+        if self.ceiling is not None:
+            if self.task != "panda":
+                raise ValueError(
+                    f"ceiling is an option of the panda task only (the height of its ceiling), "
+                    f"got ceiling={self.ceiling!r} with task {self.task!r}."
+                )
+            if not _is_number(self.ceiling) or not self.ceiling > 0:
+                raise ValueError(
+                    f"ceiling must be a positive number of metres above the robot base, got "
+                    f"{self.ceiling!r}."
+                )
         if self.goal_feedback and get_task(self.task).goal_state is None:
             raise ValueError(
                 f"goal_feedback needs a task with a goal_state to hold; {self.task!r} has none."

@@ -41,8 +41,10 @@ def make_real_env(
 ) -> EnvBase:
     """The task's real env, ended at the first violation; ``render`` adds ``"pixels"``.
 
-    ``env_kwargs`` go to the gymnasium env's constructor (e.g. a perturbed Panda's gains,
-    :class:`~torchrl_safetraj.trainers.perturb.PandaPerturbation`).
+    The gymnasium env is given ``task`` (its ``task`` keyword), so the real episodes score,
+    and end, by the same reward and constraint as the imagined ones (a Panda task with another
+    ceiling, say). ``env_kwargs`` go to the constructor too (e.g. a perturbed Panda's gains,
+    :class:`~torchrl_safetraj.trainers.perturb.PandaPerturbation`, with its own task).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -53,9 +55,8 @@ def make_real_env(
     transforms = [SafetyRejection(task.violation, terminate=True)]
     if render:
         transforms.append(PixelRenderTransform())
-    base = GymEnv(
-        ENV_IDS[task.name], render_mode="rgb_array" if render else None, **(env_kwargs or {})
-    )
+    env_kwargs = {"task": task, **(env_kwargs or {})}  # the env scores with this very task
+    base = GymEnv(ENV_IDS[task.name], render_mode="rgb_array" if render else None, **env_kwargs)
     return TransformedEnv(base, Compose(*transforms))
 
 

@@ -45,7 +45,6 @@ from torchrl_safetraj.models.gp import GPDynamics
 from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
-from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import (
@@ -110,7 +109,7 @@ def build(config: TrainConfig) -> Experiment:
     torch.set_flush_denormal(True)  # far-apart kernel rows are subnormal: 20x slower fits
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
-    task = get_task(config.task)
+    task = config.make_task()
     state = RunState(random_episodes=config.random_episodes, episodes=config.episodes)
     env = make_real_env(task)
     replay_buffer = TensorDictReplayBuffer(
@@ -216,7 +215,7 @@ def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModul
     Raises:
         ValueError: if the checkpoint has no policy that fits the config.
     """
-    task = get_task(config.task)
+    task = config.make_task()
     _, actor = make_actor(config, task)
     path = run.latest_checkpoint()
     try:
@@ -233,7 +232,7 @@ def load_model(config: TrainConfig, run: RunDir) -> GPDynamics | EnsembleDynamic
     Raises:
         ValueError: if the checkpoint has no model that fits the config.
     """
-    model, _ = make_world_model(config, get_task(config.task))
+    model, _ = make_world_model(config, config.make_task())
     path = run.latest_checkpoint()
     name = f"trainer_module.{config.world_model}"
     try:
