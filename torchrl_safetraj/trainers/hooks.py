@@ -13,8 +13,10 @@ Trainer stage               here
                             :class:`GoalFeedbackLQR`: the policy's goal feedback gain from the
                             refitted model
 ``process_optim_batch``     :meth:`ModelRefit.start_states`: the PILCO loss's input;
+                            :meth:`ExplosionGuard.before_step`: end an exploded update;
                             :meth:`UpdateGuard.before_step`: patience, fall-back
 ``optimization_stepper``    :class:`PolicyStepper`: one Adam step on ``PILCOLoss``, clipped
+                            (a gradient :meth:`ExplosionGuard.accept` refuses is dropped)
 ``post_optim``              :meth:`UpdateGuard.after_step`: undo a step that kept too little;
                             TorchRL's ``LRSchedulerHook`` (:func:`make_lr_schedule`):
                             exponential decay over the K steps
