@@ -433,20 +433,18 @@ def _certify(args: argparse.Namespace) -> Callable[[], int]:
     from torchrl_safetraj.trainers.loop import load_model, load_policy
 
     task, actor = load_policy(config, run)
-    model = load_model(config, run)
+    model, world_model = load_model(config, run)
 
     def execute() -> int:
         torch.manual_seed(args.seed)
-        dtype = getattr(torch, config.dtype)
-        sample_kwargs = {"num_features": config.num_features} if config.world_model == "gp" else {}
         certificate = SafetyCertificate(
             model,
             task,
             rollouts=args.rollouts,
             confidence=args.confidence,
             horizon=config.horizon,
-            dtype=dtype,
-            sample_kwargs=sample_kwargs,
+            dtype=world_model.dtype,  # the run's paths, drawn afresh
+            sample_kwargs=world_model.sample_kwargs,
         )(actor)
         print(f"{run.path}: {certificate.summary()}")
         steps = ", ".join(

@@ -103,7 +103,8 @@ class PILCOLoss(LossModule):
     ``frac_rejected`` (of the last rollout), ``resample_attempts`` (redraws made),
     ``num_kept`` and, for a task with a ``margin_fn``, ``margin_q05``: the 5 % quantile over
     the last rollout's ``P`` trajectories, kept or not, of each trajectory's smallest
-    :meth:`Task.margin` (how close the model expects the policy to go to the constraint). When every attempt is rejected the update is skipped: ``num_kept`` is 0,
+    :meth:`Task.margin` (how close the model expects the policy to go to the constraint).
+    When every attempt is rejected the update is skipped: ``num_kept`` is 0,
     ``loss_objective`` is a zero leaf (so ``backward`` works and leaves every actor
     gradient at ``None``) and a ``RuntimeWarning`` is issued. The loss is never NaN.
 
@@ -278,20 +279,20 @@ class PILCOLoss(LossModule):
 
     def _imagine(
         self, tensordict: TensorDictBase | None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`imagined_returns` and each trajectory's smallest margin ``(P,)``
-        (detached; ``None`` for a task without a margin)."""
+    ) -> tuple[torch.Tensor, torch.Tensor, TensorDictBase]:
+        """:meth:`imagined_returns` and the rollout they come from."""
         rollout = self._rollout(self._start(tensordict))
-        margins = None
-        if self._has_margin:
-            with torch.no_grad():
-                states = rollout.get(("next", self.tensor_keys.observation))
-                margins = self._base_env.task.margin(states).amin(dim=(-2, -1))
-        return self._returns(rollout), self._kept(rollout), margins
+        return self._returns(rollout), self._kept(rollout), rollout
+
+    @torch.no_grad()
+    def _margin_q05(self, rollout: TensorDictBase) -> torch.Tensor:
+        """The 5 % quantile over the trajectories of each one's smallest margin."""
+        states = rollout.get(("next", self.tensor_keys.observation))
+        return torch.quantile(self._base_env.task.margin(states).amin(dim=(-2, -1)), 0.05)
 
     def forward(self, tensordict: TensorDictBase | None = None) -> TensorDict:
         base = self._base_env
-        returns, kept, margins = self._imagine(tensordict)
+        returns, kept, rollout = self._imagine(tensordict)
         attempts = 0
         # rejection mode: one host sync per rollout, not per step
         while self.mode == "rejection" and attempts < self.max_resample_attempts:
@@ -301,7 +302,7 @@ class PILCOLoss(LossModule):
             # a reset redraws the paths itself, or picks other functions of a pool
             if not base.resample_on_reset and base.pool_size == base.num_paths:
                 base.resample()
-            returns, kept, margins = self._imagine(None)
+            returns, kept, rollout = self._imagine(None)
         dtype = returns.dtype
         num_kept = kept.sum()
         skipped = self.mode == "rejection" and not bool(kept.any())
@@ -325,8 +326,8 @@ class PILCOLoss(LossModule):
             num_kept=num_kept.to(dtype),
             batch_size=[],
         )
-        if margins is not None:
-            out.set("margin_q05", torch.quantile(margins, 0.05))
+        if self._has_margin:  # of the last rollout only: a redraw's margins are not scored
+            out.set("margin_q05", self._margin_q05(rollout))
         return out
 
 

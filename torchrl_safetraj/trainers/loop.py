@@ -217,31 +217,31 @@ def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModul
     """
     task = config.make_task()
     _, actor = make_actor(config, task)
-    path = run.latest_checkpoint()
-    try:
-        Checkpoint(policy=actor).load(path, components=["policy"])
-    except Exception as err:  # a foreign or damaged checkpoint
-        raise ValueError(f"cannot load the policy of {run.path}: {err}") from None
+    _load_component(run, "policy", actor, what="policy")
     return task, actor
 
 
-def load_model(config: TrainConfig, run: RunDir) -> GPDynamics | EnsembleDynamics:
-    """The dynamics model of ``run``'s last (whole) checkpoint: the one the last policy
-    update used.
+def load_model(
+    config: TrainConfig, run: RunDir
+) -> tuple[GPDynamics | EnsembleDynamics, PathwiseWorldModel]:
+    """The dynamics model of ``run``'s last (whole) checkpoint (the one the last policy
+    update used) and a world model of it built as the run's (no paths drawn).
 
     Raises:
         ValueError: if the checkpoint has no model that fits the config.
     """
-    model, _ = make_world_model(config, config.make_task())
-    path = run.latest_checkpoint()
+    model, world_model = make_world_model(config, config.make_task())
     name = f"trainer_module.{config.world_model}"
+    _load_component(run, name, model, what=f"{config.world_model} model")
+    return model, world_model
+
+
+def _load_component(run: RunDir, name: str, value, *, what: str) -> None:
+    """Loads the component ``name`` of ``run``'s last checkpoint into ``value``."""
     try:
-        Checkpoint(**{name: model}).load(path, components=[name])
+        Checkpoint(**{name: value}).load(run.latest_checkpoint(), components=[name])
     except Exception as err:  # a foreign or damaged checkpoint
-        raise ValueError(
-            f"cannot load the {config.world_model} model of {run.path}: {err}"
-        ) from None
-    return model
+        raise ValueError(f"cannot load the {what} of {run.path}: {err}") from None
 
 
 def run_threads(threads: int | None) -> int:
@@ -614,14 +614,14 @@ class Run:
 
     def _fall_back(self) -> bool:
         """:meth:`LastSafePolicy.restore`, keeping this update's goal feedback gain."""
-        restored = self.safe_policy.restore()
-        if restored and self.goal_feedback is not None:
-            self.goal_feedback.apply()
-        return restored
+        return self._keep_gain(self.safe_policy.restore())
 
     def _fall_back_to_success(self) -> bool:
         """:meth:`LastSafePolicy.restore_success`, keeping this update's goal feedback gain."""
-        restored = self.safe_policy.restore_success()
+        return self._keep_gain(self.safe_policy.restore_success())
+
+    def _keep_gain(self, restored: bool) -> bool:
+        """After a restore, the policy's goal feedback gain goes back to this update's."""
         if restored and self.goal_feedback is not None:
             self.goal_feedback.apply()
         return restored
