@@ -237,6 +237,13 @@ def test_bad_resume_folders(capsys, tmp_path, tiny_run):
         capsys, ["train", "--resume", str(tiny_run.path), "--num-paths", "9"], "different"
     )
     assert tiny_run.metrics_path.read_bytes() == before
+    old_version = before.decode().replace(",min_margin", ",retired_column", 1)
+    tiny_run.metrics_path.write_bytes(old_version.encode())
+    assert_one_line_error(
+        capsys, ["train", "--resume", str(tiny_run.path)], "lacks the columns ['min_margin']"
+    )
+    assert tiny_run.metrics_path.read_bytes() == old_version.encode()
+    tiny_run.metrics_path.write_bytes(before)
 
 
 def test_bad_config_files(capsys, tmp_path):

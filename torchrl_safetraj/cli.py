@@ -275,6 +275,7 @@ def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
         config = TrainConfig.from_dict(given, source="options").resolve()
         return config, RunDir.create(config.run_dir, config), False  # validates first
     run = RunDir.open(args.resume)
+    run.check_metrics_columns()
     saved = run.read_config()
     for name, value in given.items():
         if name in RESUMABLE or name == "output_dir":

@@ -66,6 +66,20 @@ def test_a_metrics_file_of_an_older_version_reads_its_gp_fit_column_as_model_fit
     assert "gp_fit_s" not in run.metrics_path.read_text()
 
 
+def test_a_metrics_file_without_todays_columns_cannot_be_continued(tmp_path, config):
+    run = RunDir.create(tmp_path / "run", config)
+    run.append_metrics(_row(0))
+    run.check_metrics_columns()  # today's file, and one with only a renamed column, pass
+    run.metrics_path.write_text(run.metrics_path.read_text().replace("model_fit_s", "gp_fit_s"))
+    run.check_metrics_columns()
+    header, row = run.metrics_path.read_text().splitlines()
+    keep = [i for i, key in enumerate(header.split(",")) if key != "min_margin"]
+    drop = lambda line: ",".join(line.split(",")[i] for i in keep)  # noqa: E731
+    run.metrics_path.write_text(f"{drop(header)}\n{drop(row)}\n")
+    with pytest.raises(ValueError, match=r"lacks the columns \['min_margin'\].*start a new run"):
+        run.check_metrics_columns()
+
+
 def test_truncate_drops_rows_written_after_the_checkpoint(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     for episode in range(-1, 3):

@@ -219,6 +219,31 @@ class RunDir:
         """Adds one episode's row to ``metrics.csv`` (the whole file is replaced atomically)."""
         self._write_metrics([*self.read_metrics(), row])
 
+    def check_metrics_columns(self) -> None:
+        """Raises a ``ValueError`` unless ``metrics.csv`` (if any) has this version's columns,
+        so a run is never continued into a file it would have to rewrite with gaps.
+
+        Examples:
+            >>> import tempfile
+            >>> run = RunDir(tempfile.mkdtemp())
+            >>> _ = run.metrics_path.write_text("episode,phase,return\\n")
+            >>> run.check_metrics_columns()
+            Traceback (most recent call last):
+            ...
+            ValueError: ... lacks the columns ...; it was written by another version ...
+        """
+        if not self.metrics_path.exists():
+            return
+        with open(self.metrics_path, newline="") as f:
+            header = {LEGACY_COLUMNS.get(key, key) for key in next(csv.reader(f), [])}
+        missing = [key for key in METRIC_COLUMNS if key not in header]
+        if missing:
+            raise ValueError(
+                f"{self.metrics_path} lacks the columns {missing}; it was written by another "
+                "version of torchrl_safetraj and cannot be continued: start a new run (its "
+                "config.yaml is a --config file)."
+            )
+
     def read_metrics(self) -> list[dict]:
         """The rows of ``metrics.csv``, numbers parsed (``nan`` where not applicable)."""
         if not self.metrics_path.exists():

@@ -279,6 +279,7 @@ def _action(config: TrainConfig, *, resume: bool) -> str:
             )
     if not run.has_checkpoint():  # killed before its first checkpoint
         return "restart"
+    run.check_metrics_columns()
     done = run.episodes_done()
     if done - config.random_episodes > config.episodes:
         raise ValueError(
