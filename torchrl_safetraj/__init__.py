@@ -4,10 +4,11 @@ The components snap into ordinary TorchRL scripts: a GP world model
 (:class:`GPWorldModel`, or :class:`PathwiseWorldModel` of any dynamics model such as
 :class:`EnsembleDynamics`), the imagined env (:class:`PathwiseModelEnv`), the constraint
 transform (:class:`SafetyRejection`), the soft-horizon transform (:class:`GradientDecay`),
-the PILCO loss (:class:`PILCOLoss`) and the RBF policy (:class:`RBFPolicy`, optionally with a
+the PILCO loss (:class:`PILCOLoss`, which rolls the env out with :class:`FusedRollout`) and the RBF policy (:class:`RBFPolicy`, optionally with a
 :class:`GoalFeedback`); :class:`GPDynamics` is the GP dynamics model they are built on.
 """
 
+from torchrl_safetraj.envs.fused_rollout import FusedRollout
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.ensemble import EnsembleDynamics
 from torchrl_safetraj.models.gp import GPDynamics
@@ -20,6 +21,7 @@ from torchrl_safetraj.transforms.safety import SafetyRejection
 
 __all__ = [
     "EnsembleDynamics",
+    "FusedRollout",
     "GPDynamics",
     "GPWorldModel",
     "GoalFeedback",

@@ -42,6 +42,12 @@ def exact_gp():
 
 
 @pytest.fixture(scope="session")
+def linear_mean_gp():
+    torch.manual_seed(0)
+    return GPDynamics(2, 1, mean="linear").fit(toy_transitions(60))
+
+
+@pytest.fixture(scope="session")
 def sparse_gp():
     torch.manual_seed(0)
     return GPDynamics(2, 1, num_inducing=15).fit(toy_transitions(150, seed=1))

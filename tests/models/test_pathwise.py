@@ -113,6 +113,39 @@ def test_gradcheck(model, shared_basis, request):
     assert torch.autograd.gradcheck(lambda o, a: paths(o, a, pid), (obs, act))
 
 
+@pytest.mark.parametrize("model", ["exact_gp", "sparse_gp", "linear_mean_gp"])
+@pytest.mark.parametrize("shared_basis", [False, True])
+@pytest.mark.parametrize("ids", [[0, 1, 2], [2, 0, 2, 1]])
+def test_bound_paths_are_the_paths_of_their_rows(model, shared_basis, ids, request):
+    gp = request.getfixturevalue(model)
+    paths = gp.sample_paths(3, num_features=16, shared_basis=shared_basis)
+    pid = torch.tensor(ids)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(len(ids), 2, dtype=torch.float64, generator=g, requires_grad=True)
+    act = torch.randn(len(ids), 1, dtype=torch.float64, generator=g, requires_grad=True)
+    bound = paths.bind(pid)
+    torch.testing.assert_close(bound(obs, act), paths(obs, act, pid), rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(bound, (obs, act))
+    with torch.no_grad():  # no Jacobian is formed, the values are the same
+        torch.testing.assert_close(bound(obs, act), paths(obs, act, pid), rtol=1e-12, atol=1e-12)
+
+
+def test_bad_bindings_and_rows_name_the_problem(exact_gp):
+    paths = exact_gp.sample_paths(3, num_features=16)
+    with pytest.raises(IndexError, match=r"path_id must lie in \[0, 3\)"):
+        paths.bind(torch.tensor([0, 3]))
+    with pytest.raises(ValueError, match="int64 tensor of shape \\(B,\\)"):
+        paths.bind(torch.tensor([[0, 1]]))
+    bound = paths.bind(torch.tensor([0, 1]))
+    obs, act = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64)
+    with pytest.raises(ValueError, match="bound to 2 rows"):
+        bound(obs[:1], act[:1])
+    with pytest.raises(ValueError, match=r"action \(2, 1\)"):
+        bound(obs, torch.zeros(2, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="must be torch.float64 like the paths"):
+        bound(obs.float(), act.float())
+
+
 def test_float32_paths_match_float64(exact_gp, test_inputs):
     obs, act = test_inputs
     gen = torch.Generator().manual_seed(3)

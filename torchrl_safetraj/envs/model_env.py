@@ -23,18 +23,19 @@ never reset, so no row stitches two trajectories together.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import unravel_key
-from torch import nn
+from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_safetraj.models.base import NEXT_OBSERVATION, module_dtype
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.tasks.base import Task
 
 
@@ -141,6 +142,9 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         self._dtype = dtype
         self._drawn = False  # paths are drawn at the first reset (or step)
         self._checked = False  # the one-row check of the world model's output
+        self._plain_world_model = isinstance(world_model, PathwiseWorldModel) and [
+            unravel_key(k) for k in (*world_model.in_keys, *world_model.out_keys)
+        ] == [*_ENV_KEYS, NEXT_OBSERVATION]
         self._make_specs(dtype)
 
     def _make_specs(self, dtype: torch.dtype) -> None:
@@ -210,6 +214,29 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             "task_reward": self.task.reward(obs, width=self.reward_width),
             "penalty": self.task.penalty(obs),
         }
+
+    def dynamics(self, path_id: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        """The world model as a function ``step(observation, action) -> next observation``
+        for rows of fixed ``path_id`` ``(P,)`` (a rollout): without a TensorDict, and with the
+        rows' paths bound once when the world model is a
+        :class:`~torchrl_safetraj.models.world_model.PathwiseWorldModel` of default keys
+        (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`'s steps)."""
+        if not self._drawn:
+            self.resample()
+        wm = self.world_model
+        if self._plain_world_model:
+            return wm.bind(path_id)
+
+        def step(observation: Tensor, action: Tensor) -> Tensor:
+            values = {"observation": observation, "action": action, "path_id": path_id}
+            row = TensorDict(
+                {key: values[unravel_key(key)] for key in wm.in_keys},
+                batch_size=observation.shape[:1],
+                device=self.device,
+            )
+            return wm(row).get(NEXT_OBSERVATION)
+
+        return step
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self._drawn:

@@ -277,6 +277,16 @@ class GPSamplePaths(nn.Module):
         jac_a.addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
         return update, jac_a.mul_(self.input_scale[..., :dim])
 
+    def bind(self, path_id: Tensor) -> BoundPaths:
+        """These paths for rows ``path_id`` ``(B,)``, fixed for a whole rollout: the rows'
+        tensors are gathered once here instead of at every evaluation (:class:`BoundPaths`).
+
+        Raises:
+            ValueError: if ``path_id`` is not int64 of shape ``(B,)``.
+            IndexError: if an id is outside ``[0, P)``.
+        """
+        return BoundPaths(self, path_id)
+
     def _check_inputs(self, observation: Tensor, action: Tensor, path_id: Tensor) -> None:
         if observation.dim() != 2 or observation.shape[-1] != self.obs_dim:
             raise ValueError(
@@ -299,6 +309,139 @@ class GPSamplePaths(nn.Module):
                 f"{observation.dtype} and {action.dtype}; cast them or draw the paths with "
                 "sample_paths(..., dtype=...)."
             )
+
+
+class _BoundEvaluation(torch.autograd.Function):
+    """:class:`_PathEvaluation` on pre-gathered rows, with its Jacobian formed in the forward."""
+
+    @staticmethod
+    def forward(ctx, z, bound):
+        delta, jacobian_t = bound._evaluate(z, with_jacobian=ctx.needs_input_grad[0])
+        if jacobian_t is not None:
+            ctx.save_for_backward(jacobian_t)
+        return delta
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        (jacobian_t,) = ctx.saved_tensors
+        return torch.bmm(jacobian_t, grad_out.unsqueeze(-1)).squeeze(-1), None
+
+
+class BoundPaths:
+    """:class:`GPSamplePaths` bound to the path ids of ``B`` rows: a rollout's dynamics.
+
+    Built by :meth:`GPSamplePaths.bind`. Row ``b`` follows path ``path_id[b]`` at every call,
+    so each row's prior weights, frequencies and update weights are gathered once (not at all
+    when ``path_id`` is ``0 .. P - 1``), and kept in the layouts the evaluation multiplies
+    in: the frequencies output-major for one batched product per row and output, the support
+    with a column of ones so a single product gives both the update's sum and its Jacobian.
+    The values are those of :meth:`GPSamplePaths.forward` on the same rows (tested).
+
+    Calling it on ``observation`` ``(B, D)`` and ``action`` ``(B, U)`` returns the deltas
+    ``(B, D)``, differentiable in both.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> _ = torch.manual_seed(0)
+        >>> obs, act = torch.randn(30, 2, dtype=torch.float64), torch.randn(30, 1, dtype=torch.float64)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[30])
+        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.1 * act
+        >>> paths = GPDynamics(2, 1).fit(data).sample_paths(4)
+        >>> ids = torch.tensor([3, 1, 1])
+        >>> bound = paths.bind(ids)
+        >>> torch.allclose(bound(obs[:3], act[:3]), paths(obs[:3], act[:3], ids))
+        True
+    """
+
+    def __init__(self, paths: GPSamplePaths, path_id: Tensor) -> None:
+        rows = path_id.shape[0] if path_id.dim() == 1 else -1
+        if path_id.dtype != torch.int64 or rows < 0:
+            raise ValueError(
+                f"bind: path_id must be an int64 tensor of shape (B,), got dtype {path_id.dtype} "
+                f"and shape {tuple(path_id.shape)}."
+            )
+        if rows and not bool(((path_id >= 0) & (path_id < paths.num_paths)).all()):
+            raise IndexError(
+                f"path_id must lie in [0, {paths.num_paths}) for {paths.num_paths} sampled paths; "
+                "draw more paths with sample_paths(num_paths=...) or fix the ids."
+            )
+        identity = rows == paths.num_paths and torch.equal(
+            path_id, torch.arange(rows, device=path_id.device)
+        )
+
+        def rows_of(tensor: Tensor, dim: int) -> Tensor:
+            return tensor if identity else tensor.index_select(dim, path_id)
+
+        self.paths = paths
+        self.num_rows = rows
+        D, F = paths.obs_dim, paths.num_features
+        dim = paths.support_t.shape[1]
+        self.prior_weights = rows_of(paths.prior_weights, 0)  # (B, D, F)
+        basis = paths.basis if paths.shared_basis else rows_of(paths.basis, 0)
+        self.basis = basis  # (B or 1, E + 1, D F)
+        # (B or 1) D rows of (E, F): d prior_d / d z = -sum_f freq_df sin_f w_f as one bmm
+        self.freq = basis[:, :dim].unflatten(-1, (D, F)).transpose(1, 2).contiguous()
+        self.update_weights = rows_of(paths.update_weights, 1)  # (D, B, S)
+        ones = paths.support_t.new_ones(D, paths.support_t.shape[-1], 1)
+        self.support_one = torch.cat([paths.support_t.transpose(1, 2), ones], dim=-1)  # (D, S, E+1)
+
+    def __call__(self, observation: Tensor, action: Tensor) -> Tensor:
+        if observation.shape[0] != self.num_rows:
+            raise ValueError(
+                f"BoundPaths: bound to {self.num_rows} rows, got observation of shape "
+                f"{tuple(observation.shape)}; bind the paths to these rows' path ids."
+            )
+        paths = self.paths
+        if observation.shape[-1] != paths.obs_dim or action.shape != (
+            self.num_rows,
+            paths.action_dim,
+        ):
+            raise ValueError(
+                f"BoundPaths: observation must have shape ({self.num_rows}, {paths.obs_dim}) "
+                f"and action ({self.num_rows}, {paths.action_dim}), got "
+                f"{tuple(observation.shape)} and {tuple(action.shape)}."
+            )
+        if observation.dtype != paths.dtype or action.dtype != paths.dtype:
+            raise ValueError(
+                f"BoundPaths: observation and action must be {paths.dtype} like the paths, got "
+                f"{observation.dtype} and {action.dtype}."
+            )
+        return _BoundEvaluation.apply(torch.cat([observation, action], dim=-1), self)
+
+    def _evaluate(self, z: Tensor, *, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        """``delta`` ``(B, D)`` and, if asked, ``(d delta / d z)^T`` ``(B, E, D)``."""
+        paths = self.paths
+        rows, dim = z.shape
+        D, F = paths.obs_dim, paths.num_features
+        z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]
+        weights = self.prior_weights
+        if paths.shared_basis:
+            arg = (z_aug @ self.basis[0]).view(rows, D, F)
+        else:
+            arg = torch.bmm(z_aug.unsqueeze(1), self.basis).view(rows, D, F)
+        delta = torch.cos(arg).mul_(weights).sum(-1)  # the prior, (B, D)
+        a_one = torch.addcmul(paths.input_offset, z_aug, paths.input_scale)  # [a_d(z), 1]
+        a_aug = torch.cat([a_one, torch.linalg.vecdot(a_one, a_one).unsqueeze(-1)], dim=-1)
+        weighted = torch.bmm(a_aug, paths.support_aug).exp2_().mul_(self.update_weights)
+        sums = torch.bmm(weighted, self.support_one)  # [sum_s k v X_s, sum_s k v], (D, B, E+1)
+        update = sums[..., dim]
+        delta.add_(update.t()).add_(torch.addmm(paths.target_mean, z, paths.mean_weight_t))
+        if not with_jacobian:
+            return delta, None
+        sin_w = arg.sin_().mul_(weights)  # -d prior / d arg, (B, D, F)
+        if paths.shared_basis:  # (D, B, F) @ (D, F, E)
+            minus_prior = torch.bmm(sin_w.transpose(0, 1), self.freq[0].transpose(1, 2))
+            minus_prior = minus_prior.permute(1, 2, 0)  # (B, E, D)
+        else:  # (B D, E, F) @ (B D, F, 1)
+            minus_prior = torch.bmm(self.freq.view(rows * D, dim, F), sin_w.view(rows * D, F, 1))
+            minus_prior = minus_prior.view(rows, D, dim).transpose(1, 2)
+        # d update / d a = sum_s k v (X_s - a)
+        jac_a = sums[..., :dim].addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
+        jac_a = jac_a.mul_(paths.input_scale[..., :dim]).permute(1, 2, 0)  # (B, E, D)
+        return delta, jac_a.sub_(minus_prior).add_(paths.mean_weight_t)
 
 
 def _zero_mean_weight(module: GPSamplePaths, state_dict, prefix, *args) -> None:

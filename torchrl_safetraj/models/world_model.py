@@ -23,13 +23,14 @@ and the plain objective without being rebuilt.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torch import nn
+from torch import Tensor, nn
 
 from torchrl_safetraj.models.base import module_dtype
 
@@ -145,26 +146,49 @@ class PathwiseWorldModel(TensorDictModuleBase):
         self.paths = self.model.sample_paths(num_paths, dtype=self.dtype, **self.sample_kwargs)
         return self.paths
 
+    def next_observation(self, observation: Tensor, action: Tensor, path_id: Tensor) -> Tensor:
+        """``observation + f(observation, action)`` on each row's path, as tensors.
+
+        Args:
+            observation: ``(*batch, D)``.
+            action: ``(*batch, U)``.
+            path_id: ``(*batch,)`` int64 (ignored in mode ``"mean"``).
+
+        Returns:
+            ``(*batch, D)``, what :meth:`forward` writes.
+        """
+        if self.mode == "mean":
+            return observation + self.model.predict(observation, action)[0].to(observation.dtype)
+        if self.paths is None:
+            raise RuntimeError(
+                f"{type(self).__name__}: no function samples drawn yet; call "
+                "resample(num_paths) (PathwiseModelEnv does so on reset)."
+            )
+        batch = observation.shape[:-1]
+        delta = self.paths(
+            observation.reshape(-1, observation.shape[-1]),
+            action.reshape(-1, action.shape[-1]),
+            path_id.reshape(-1),
+        )
+        return observation + delta.reshape(*batch, -1)
+
+    def bind(self, path_id: Tensor) -> Callable[[Tensor, Tensor], Tensor]:
+        """:meth:`next_observation` for rows whose ``path_id`` ``(B,)`` is fixed (a rollout):
+        ``step(observation, action) -> next observation``, each ``(B, .)``. Paths that have a
+        ``bind(path_id)`` method (:meth:`GPSamplePaths.bind
+        <torchrl_safetraj.models.pathwise.GPSamplePaths.bind>`) do their per-row work once here.
+        """
+        bind = getattr(self.paths, "bind", None)
+        if self.mode == "mean" or not callable(bind):
+            return lambda observation, action: self.next_observation(observation, action, path_id)
+        bound = bind(path_id)
+        return lambda observation, action: observation + bound(observation, action)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs_key, action_key, path_key = self.in_keys
-        obs = tensordict.get(obs_key)
-        action = tensordict.get(action_key)
-        if self.mode == "mean":
-            delta = self.model.predict(obs, action)[0].to(obs.dtype)
-        else:
-            if self.paths is None:
-                raise RuntimeError(
-                    f"{type(self).__name__}: no function samples drawn yet; call "
-                    "resample(num_paths) (PathwiseModelEnv does so on reset)."
-                )
-            path_id = tensordict.get(path_key)
-            batch = obs.shape[:-1]
-            delta = self.paths(
-                obs.reshape(-1, obs.shape[-1]),
-                action.reshape(-1, action.shape[-1]),
-                path_id.reshape(-1),
-            ).reshape(*batch, -1)
-        tensordict.set(self.out_keys[0], obs + delta)
+        path_id = tensordict.get(path_key) if self.mode == "sample" else None
+        following = self.next_observation(tensordict.get(obs_key), tensordict.get(action_key), path_id)
+        tensordict.set(self.out_keys[0], following)
         return tensordict
 
 

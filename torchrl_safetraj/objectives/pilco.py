@@ -29,33 +29,26 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule
 
+from torchrl_safetraj.envs.fused_rollout import FusedRollout, unwrap
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
 _MODES = ("rejection", "penalty", "none")
+_ROLLOUTS = ("auto", "fused", "env")
 
 
 def _unwrap(env: EnvBase) -> tuple[PathwiseModelEnv, list]:
     """The PathwiseModelEnv under ``env`` and every transform stacked on it."""
-    transforms, stack = [], []
-    while isinstance(env, TransformedEnv):
-        stack.append(env.transform)
-        env = env.base_env
-    while stack:
-        transform = stack.pop()
-        if isinstance(transform, Compose):
-            stack.extend(transform.transforms)
-        else:
-            transforms.append(transform)
-    if not isinstance(env, PathwiseModelEnv):
+    base, transforms = unwrap(env)
+    if not isinstance(base, PathwiseModelEnv):
         raise ValueError(
             f"PILCOLoss: model_env must be a PathwiseModelEnv, possibly inside a TransformedEnv, "
-            f"got {type(env).__name__}."
+            f"got {type(base).__name__}."
         )
-    return env, transforms
+    return base, transforms
 
 
 class PILCOLoss(LossModule):
@@ -76,6 +69,10 @@ class PILCOLoss(LossModule):
             trajectories in full: the baseline that ignores the constraint).
         max_resample_attempts: redraws after a rollout in which every trajectory was
             rejected (the paper uses 10).
+        rollout: how the imagined rollout runs: ``"fused"``, one loop over the dynamics with
+            the scores and flags computed once (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`,
+            the same TensorDict as TorchRL's); ``"env"``, TorchRL's ``env.rollout`` (the
+            reference); ``"auto"`` (default), fused where the env stack and the actor allow.
 
     **How the mode sets the penalty.** The model env writes the task reward ``r`` and the
     penalty ``c`` of every state as separate entries (keys ``task_reward`` and ``penalty``);
@@ -168,10 +165,13 @@ class PILCOLoss(LossModule):
         horizon: int,
         mode: Literal["rejection", "penalty", "none"] = "rejection",
         max_resample_attempts: int = 10,
+        rollout: Literal["auto", "fused", "env"] = "auto",
     ) -> None:
         super().__init__()
         if mode not in _MODES:
             raise ValueError(f"PILCOLoss: mode must be one of {_MODES}, got {mode!r}.")
+        if rollout not in _ROLLOUTS:
+            raise ValueError(f"PILCOLoss: rollout must be one of {_ROLLOUTS}, got {rollout!r}.")
         if not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"PILCOLoss: horizon must be a positive int, got {horizon!r}.")
         if not isinstance(max_resample_attempts, int) or max_resample_attempts < 0:
@@ -192,6 +192,14 @@ class PILCOLoss(LossModule):
         self.horizon = horizon
         self.mode = mode
         self.max_resample_attempts = max_resample_attempts
+        problem = FusedRollout.unsupported(model_env, actor)
+        if rollout == "fused" and problem is not None:
+            raise ValueError(
+                f"PILCOLoss: rollout='fused' cannot run this stack: {problem}; use rollout='env' "
+                "or 'auto'."
+            )
+        fused = rollout != "env" and problem is None
+        self.__dict__["_fused"] = FusedRollout(model_env, actor) if fused else None
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -221,7 +229,14 @@ class PILCOLoss(LossModule):
             start.set("observation", obs)
         return start
 
+    @property
+    def rollout(self) -> str:
+        """``"fused"`` or ``"env"``: how this loss rolls out (see ``rollout=``)."""
+        return "env" if self._fused is None else "fused"
+
     def _rollout(self, start: TensorDict) -> TensorDictBase:
+        if self._fused is not None:
+            return self._fused.rollout(self.horizon, start)
         env = self.model_env
         return env.rollout(
             self.horizon,
