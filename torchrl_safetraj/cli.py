@@ -47,6 +47,7 @@ RESUMABLE = (
     "progress",
     "threads",
     "checkpoint_interval",
+    "compile_policy",
 )
 _CHOICES = {
     "safety": SAFETY_MODES,

@@ -184,3 +184,48 @@ def test_a_stack_it_cannot_run_is_named_and_auto_falls_back(box_task, make_linea
     assert "may read only" in FusedRollout.unsupported(env.base_env, reader)
     with pytest.raises(ValueError, match="rollout must be one of"):
         PILCOLoss(actor, env, horizon=4, rollout="compiled")
+
+
+def test_a_policy_that_fails_to_compile_runs_eagerly_with_one_warning(monkeypatch):
+    import torchrl_safetraj.envs.fused_rollout as fused_rollout
+
+    def broken_compile(module, **kwargs):  # TEST MOCK of a compiler that cannot build
+        def call(*args):
+            raise RuntimeError("no C++ compiler\nsecond line")
+
+        return call
+
+    monkeypatch.setattr(fused_rollout.torch, "compile", broken_compile)
+    task, env, actor = make_stack("cartpole")
+    start = TensorDict(observation=task.initial_distribution(dtype=torch.float64).sample((P,)),
+                       batch_size=[P])
+    loss = PILCOLoss(actor, env, horizon=T, compile_policy=True)
+    with pytest.warns(RuntimeWarning, match=r"compile of RBFPolicy failed \(RuntimeError: no C\+\+ compiler\); it runs eagerly"):
+        torch.manual_seed(3)
+        out = loss(start.clone())
+    reference = PILCOLoss(actor, env, horizon=T, rollout="env")
+    torch.manual_seed(3)
+    assert torch.equal(out["loss_objective"], reference(start.clone())["loss_objective"])
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once: later calls are eager and silent
+        loss(start.clone())
+
+
+def test_the_compiled_policy_gives_the_loss_and_gradient_to_float32_round_off():
+    task, env, actor = make_stack("cartpole", dtype=torch.float32)
+    start = TensorDict(observation=task.initial_distribution(dtype=torch.float32).sample((P,)),
+                       batch_size=[P])
+    results = []
+    for kwargs in ({"compile_policy": True}, {"rollout": "env"}):
+        loss = PILCOLoss(actor, env, horizon=T, mode="penalty", **kwargs)
+        actor.zero_grad()
+        torch.manual_seed(3)
+        out = loss(start.clone())
+        out["loss_objective"].backward()
+        results.append((out["loss_objective"], torch.cat([p.grad.flatten() for p in actor.parameters()])))
+    (compiled, compiled_grad), (reference, reference_grad) = results
+    torch.testing.assert_close(compiled, reference, rtol=1e-5, atol=1e-6)
+    assert reference_grad.abs().max() > 1e-3
+    torch.testing.assert_close(compiled_grad, reference_grad, rtol=1e-4, atol=1e-5 * reference_grad.abs().max().item())

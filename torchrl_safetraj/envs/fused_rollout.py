@@ -30,11 +30,13 @@ TorchRL rollout.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import unravel_key
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
@@ -68,6 +70,12 @@ class FusedRollout:
             ``TransformedEnv`` of ``SafetyRejection`` / ``GradientDecay`` transforms.
         actor: the policy, a TensorDict module reading ``"observation"`` (and optionally
             ``"path_id"``) and writing ``"action"``.
+
+    Keyword Args:
+        compile_policy: run the actor's module through ``torch.compile`` (its forward and
+            backward become a few fused kernels instead of some 30 small ones per step; the
+            first call of each kind, with and without gradients, compiles for several
+            seconds). If compiling fails the policy runs eagerly, with one warning.
 
     Raises:
         ValueError: if the stack holds anything else (:meth:`unsupported` says what).
@@ -106,7 +114,9 @@ class FusedRollout:
         (torch.Size([8, 10]), True)
     """
 
-    def __init__(self, env: EnvBase, actor: TensorDictModuleBase) -> None:
+    def __init__(
+        self, env: EnvBase, actor: TensorDictModuleBase, *, compile_policy: bool = False
+    ) -> None:
         problem = self.unsupported(env, actor)
         if problem is not None:
             raise ValueError(f"FusedRollout: {problem}; roll it out with env.rollout instead.")
@@ -120,7 +130,9 @@ class FusedRollout:
             and [unravel_key(k) for k in actor.in_keys] == ["observation"]
             and [unravel_key(k) for k in actor.out_keys] == ["action"]
         )
-        self._policy = actor.module if plain else None
+        self._policy = None
+        if plain:
+            self._policy = CompiledOrEager(actor.module) if compile_policy else actor.module
 
     @staticmethod
     def unsupported(env: EnvBase, actor: TensorDictModuleBase) -> str | None:
@@ -216,6 +228,34 @@ class FusedRollout:
                 current.set(key, _shift(reset.get(key), following.get(key)))
         current.set("next", following)
         return current
+
+
+class CompiledOrEager:
+    """``torch.compile(module)``, or ``module`` itself once compiling has failed (one warning).
+
+    A failure to compile (no C++ compiler, an unsupported op, a backend error) surfaces at the
+    first call of each new graph; the call is then repeated eagerly, so an error of the module
+    itself is raised by the eager call as it would be without compiling.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+        self._compiled = torch.compile(module, dynamic=False)
+
+    def __call__(self, *args: Tensor) -> Tensor:
+        if self._compiled is None:
+            return self.module(*args)
+        try:
+            return self._compiled(*args)
+        except Exception as err:  # noqa: BLE001 - any compiler failure means: run eagerly
+            self._compiled = None
+            warnings.warn(
+                f"torch.compile of {type(self.module).__name__} failed ({type(err).__name__}: "
+                f"{str(err).splitlines()[0] if str(err) else ''}); it runs eagerly from now on.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return self.module(*args)
 
 
 def _shift(first: Tensor, later: Tensor) -> Tensor:

@@ -333,10 +333,8 @@ class BoundPaths:
 
     Built by :meth:`GPSamplePaths.bind`. Row ``b`` follows path ``path_id[b]`` at every call,
     so each row's prior weights, frequencies and update weights are gathered once (not at all
-    when ``path_id`` is ``0 .. P - 1``), and kept in the layouts the evaluation multiplies
-    in: the frequencies output-major for one batched product per row and output, the support
-    with a column of ones so a single product gives both the update's sum and its Jacobian.
-    The values are those of :meth:`GPSamplePaths.forward` on the same rows (tested).
+    when ``path_id`` is ``0 .. P - 1``) instead of at every step. The values are those of
+    :meth:`GPSamplePaths.forward` on the same rows (tested).
 
     Calling it on ``observation`` ``(B, D)`` and ``action`` ``(B, U)`` returns the deltas
     ``(B, D)``, differentiable in both.
@@ -382,11 +380,11 @@ class BoundPaths:
         self.prior_weights = rows_of(paths.prior_weights, 0)  # (B, D, F)
         basis = paths.basis if paths.shared_basis else rows_of(paths.basis, 0)
         self.basis = basis  # (B or 1, E + 1, D F)
-        # (B or 1) D rows of (E, F): d prior_d / d z = -sum_f freq_df sin_f w_f as one bmm
-        self.freq = basis[:, :dim].unflatten(-1, (D, F)).transpose(1, 2).contiguous()
+        if paths.shared_basis:  # (1, D, E, F): one GEMM per output
+            self.freq = basis[:, :dim].unflatten(-1, (D, F)).transpose(1, 2).contiguous()
+        else:  # (B, E, D, F), a view
+            self.freq = basis[:, :dim].unflatten(-1, (D, F))
         self.update_weights = rows_of(paths.update_weights, 1)  # (D, B, S)
-        ones = paths.support_t.new_ones(D, paths.support_t.shape[-1], 1)
-        self.support_one = torch.cat([paths.support_t.transpose(1, 2), ones], dim=-1)  # (D, S, E+1)
 
     def __call__(self, observation: Tensor, action: Tensor) -> Tensor:
         if observation.shape[0] != self.num_rows:
@@ -415,31 +413,29 @@ class BoundPaths:
         """``delta`` ``(B, D)`` and, if asked, ``(d delta / d z)^T`` ``(B, E, D)``."""
         paths = self.paths
         rows, dim = z.shape
-        D, F = paths.obs_dim, paths.num_features
+        weights = self.prior_weights  # (B, D, F)
         z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]
-        weights = self.prior_weights
         if paths.shared_basis:
-            arg = (z_aug @ self.basis[0]).view(rows, D, F)
+            arg = (z_aug @ self.basis[0]).view_as(weights)
         else:
-            arg = torch.bmm(z_aug.unsqueeze(1), self.basis).view(rows, D, F)
+            arg = torch.bmm(z_aug.unsqueeze(1), self.basis).view_as(weights)
         delta = torch.cos(arg).mul_(weights).sum(-1)  # the prior, (B, D)
         a_one = torch.addcmul(paths.input_offset, z_aug, paths.input_scale)  # [a_d(z), 1]
         a_aug = torch.cat([a_one, torch.linalg.vecdot(a_one, a_one).unsqueeze(-1)], dim=-1)
         weighted = torch.bmm(a_aug, paths.support_aug).exp2_().mul_(self.update_weights)
-        sums = torch.bmm(weighted, self.support_one)  # [sum_s k v X_s, sum_s k v], (D, B, E+1)
-        update = sums[..., dim]
+        update = weighted.sum(-1)  # (D, B)
         delta.add_(update.t()).add_(torch.addmm(paths.target_mean, z, paths.mean_weight_t))
         if not with_jacobian:
             return delta, None
         sin_w = arg.sin_().mul_(weights)  # -d prior / d arg, (B, D, F)
-        if paths.shared_basis:  # (D, B, F) @ (D, F, E)
+        if paths.shared_basis:  # (D, B, F) @ (D, F, E), one GEMM per output
             minus_prior = torch.bmm(sin_w.transpose(0, 1), self.freq[0].transpose(1, 2))
-            minus_prior = minus_prior.permute(1, 2, 0)  # (B, E, D)
-        else:  # (B D, E, F) @ (B D, F, 1)
-            minus_prior = torch.bmm(self.freq.view(rows * D, dim, F), sin_w.view(rows * D, F, 1))
-            minus_prior = minus_prior.view(rows, D, dim).transpose(1, 2)
-        # d update / d a = sum_s k v (X_s - a)
-        jac_a = sums[..., :dim].addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
+            minus_prior = minus_prior.permute(1, 2, 0)
+        else:
+            minus_prior = (self.freq * sin_w.unsqueeze(1)).sum(-1)
+        # d update / d a = sum_s k v (X_s - a); (X^T (k v)^T)^T is the fast GEMM shape
+        jac_a = torch.bmm(paths.support_t, weighted.transpose(1, 2)).transpose(1, 2)
+        jac_a.addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
         jac_a = jac_a.mul_(paths.input_scale[..., :dim]).permute(1, 2, 0)  # (B, E, D)
         return delta, jac_a.sub_(minus_prior).add_(paths.mean_weight_t)
 

@@ -73,6 +73,8 @@ class PILCOLoss(LossModule):
             the scores and flags computed once (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`,
             the same TensorDict as TorchRL's); ``"env"``, TorchRL's ``env.rollout`` (the
             reference); ``"auto"`` (default), fused where the env stack and the actor allow.
+        compile_policy: a fused rollout runs the actor's module through ``torch.compile``
+            (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`); default ``False``.
 
     **How the mode sets the penalty.** The model env writes the task reward ``r`` and the
     penalty ``c`` of every state as separate entries (keys ``task_reward`` and ``penalty``);
@@ -166,6 +168,7 @@ class PILCOLoss(LossModule):
         mode: Literal["rejection", "penalty", "none"] = "rejection",
         max_resample_attempts: int = 10,
         rollout: Literal["auto", "fused", "env"] = "auto",
+        compile_policy: bool = False,
     ) -> None:
         super().__init__()
         if mode not in _MODES:
@@ -199,7 +202,9 @@ class PILCOLoss(LossModule):
                 "or 'auto'."
             )
         fused = rollout != "env" and problem is None
-        self.__dict__["_fused"] = FusedRollout(model_env, actor) if fused else None
+        self.__dict__["_fused"] = (
+            FusedRollout(model_env, actor, compile_policy=compile_policy) if fused else None
+        )
 
     @property
     def in_keys(self) -> list[NestedKey]:

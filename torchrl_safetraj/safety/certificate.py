@@ -31,6 +31,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.envs import TransformedEnv
 
+from torchrl_safetraj.envs.fused_rollout import FusedRollout
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.tasks.base import Task
@@ -214,7 +215,10 @@ class SafetyCertificate:
                 PathwiseModelEnv(self.world_model, task=self.task, num_paths=size),
                 SafetyRejection(self.task.violation),
             )
-            rollout = env.rollout(horizon, actor, break_when_any_done=False)  # fresh paths
+            if FusedRollout.unsupported(env, actor) is None:  # fresh paths at the reset
+                rollout = FusedRollout(env, actor).rollout(horizon)
+            else:
+                rollout = env.rollout(horizon, actor, break_when_any_done=False)
             violated = rollout.get(("next", "violated"))[..., 0]  # (size, T), sticky
             steps = torch.where(violated.any(-1), violated.to(torch.int64).argmax(-1) + 1, 0)
             first += torch.bincount(steps, minlength=horizon + 1)

@@ -123,6 +123,7 @@ class TrainConfig:
     # float32 for the Panda too: with the linear mean and the joint limits its 50-step gradients
     # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)
     dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
+    compile_policy: bool = False  #: torch.compile the policy in imagined rollouts (speed only).
     num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
     gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit and output, warm-started.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).

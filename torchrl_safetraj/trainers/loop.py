@@ -138,6 +138,7 @@ def build(config: TrainConfig) -> Experiment:
         horizon=config.horizon,
         mode=config.safety,
         max_resample_attempts=config.max_resample_attempts,
+        compile_policy=config.compile_policy,
     )
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     collector = Collector(

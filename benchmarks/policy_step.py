@@ -1,0 +1,186 @@
+"""One policy step of ``safetraj train`` at each task's defaults: TorchRL's rollout against the fused one.
+
+A policy step is what every one of an update's K steps runs: ``PILCOLoss`` forward (one
+imagined rollout of T steps on P paths, scores, rejection), backward to the policy's
+parameters, gradient clipping and the Adam step. The loss, the env stack, the policy and the
+optimiser are those ``build(TrainConfig(task=...).resolve())`` makes, so the sizes are the
+defaults':
+
+* ``cartpole``: P = 256 paths drawn once per update, T = 50, 256 random features per path
+  and output, N = 450 transitions (the data of the last update of an 8-episode run), 4
+  outputs, the goal-feedback RBF policy with 100 centres, rejection, float32;
+* ``panda``: P = 20 paths of a pool of 100, T = 50, 256 features, N = 1300 transitions (a
+  25-episode run's last update), 14 outputs with the linear prior mean, the RBF policy with
+  the joint-limit clamp, rejection, float32.
+
+The GP is fitted for 5 L-BFGS iterations per output (a step's cost does not depend on the
+hyper-parameters' values): the cart-pole on transitions of its true dynamics under random
+forces, the Panda on a smooth synthetic map of its 14-D state and 7 actions around the start.
+
+``env`` is the rollout of commit 8fe72b8 and before (``PILCOLoss(rollout="env")``: TorchRL's
+``env.rollout`` of the model env, :class:`~torchrl_safetraj.models.pathwise.GPSamplePaths`
+evaluated per step with its path gathers); ``fused`` is today's default
+(:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`, bound paths). Both run on the
+same paths and start states in this process. Times are the best of 5 means over a few steps
+after a warm-up (``pathwise._timed``).
+
+Operation counts are of one step, counted by a dispatch mode: matrix products as ``2 m n k``,
+every pointwise op and reduction as one operation per element (transcendentals included),
+memory ops (gathers, copies, views) as none. The machine's matrix-product rate is the best of a
+1024 x 1024 x 1024 float32 ``torch.mm`` at the same threads; ``of peak`` is the step's
+operations per second over that rate.
+
+Run: ``python benchmarks/policy_step.py`` (about 2 minutes on 2 cores; ``--task`` picks one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from pathwise import _timed, cartpole_data
+from tensordict import TensorDict
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
+
+from torchrl_safetraj import PILCOLoss
+from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.loop import build
+
+NUM_DATA = {"cartpole": 450, "panda": 1300}
+VARIANTS = {  # name -> PILCOLoss options
+    "env": {"rollout": "env"},
+    "fused": {"rollout": "fused"},
+    "fused compiled": {"rollout": "fused", "compile_policy": True},
+}
+
+
+def panda_data(n: int, task, seed: int = 0) -> TensorDict:
+    """A smooth synthetic map of the Panda's state and action, ``n`` transitions."""
+    g = torch.Generator().manual_seed(seed)
+    obs = task.init_mean + task.operating_std * torch.randn(n, task.obs_dim, generator=g)
+    low, high = task.action_low, task.action_high
+    act = low + (high - low) * torch.rand(n, task.action_dim, generator=g)
+    mix = 0.1 * torch.randn(task.obs_dim + task.action_dim, task.obs_dim, generator=g)
+    z = torch.cat([obs, act], -1)
+    nxt = obs + torch.tanh(z @ mix) + 0.01 * torch.randn(n, task.obs_dim, generator=g)
+    data = TensorDict(observation=obs, action=act, batch_size=[n])
+    data["next", "observation"] = nxt
+    return data.to(torch.float64)
+
+
+def setup(task_name: str):
+    """The run's components with a fitted GP and drawn paths; the policy made non-trivial."""
+    config = TrainConfig(
+        task=task_name, gp_max_iter=5, gp_restart=False, wandb="disabled", video=False
+    ).resolve()
+    exp = build(config)
+    exp.collector.shutdown()
+    n = NUM_DATA[task_name]
+    data = cartpole_data(n) if task_name == "cartpole" else panda_data(n, exp.task)
+    exp.model.fit(data)
+    base = exp.loss._base_env
+    base.resample()
+    torch.manual_seed(0)
+    with torch.no_grad():  # weights and gains off zero, so every term of the step has work
+        exp.policy.weights.normal_(0.0, 0.3)
+        if exp.policy.feedback is not None:
+            exp.policy.feedback.gain.normal_(0.0, 1.0)
+    start = TensorDict(batch_size=[base.num_paths])
+    if config.fixed_samples:
+        p0 = exp.task.initial_distribution(dtype=base.dtype)
+        start.set("observation", p0.sample((base.num_paths,)))
+    return config, exp, start
+
+
+def policy_step(loss: PILCOLoss, optimizer, params, start: TensorDict, clip: float):
+    def step():
+        optimizer.zero_grad()
+        loss(start.clone())["loss_objective"].backward()
+        torch.nn.utils.clip_grad_norm_(params, clip)
+        optimizer.step()
+
+    return step
+
+
+class PointwiseCounter(TorchDispatchMode):
+    """Counts one operation per element of every pointwise op's output and reduction's input."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        tags = getattr(func, "tags", ())
+        if torch.Tag.pointwise in tags and isinstance(out, torch.Tensor):
+            self.ops += out.numel()
+        elif func.name().split("::")[-1].split(".")[0] in ("sum", "amax", "amin", "cumsum"):
+            first = args[0] if args else None
+            if isinstance(first, torch.Tensor):
+                self.ops += first.numel()
+        return out
+
+
+def count_ops(step) -> tuple[float, float]:
+    """``(matrix-product FLOP, pointwise ops)`` of one call of ``step``."""
+    with FlopCounterMode(display=False) as flops:
+        step()
+    with PointwiseCounter() as pointwise:
+        step()
+    return float(flops.get_total_flops()), float(pointwise.ops)
+
+
+def matmul_rate() -> float:
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    return 2 * 1024**3 / _timed(lambda: torch.mm(a, b), repeats=10)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", choices=["cartpole", "panda", "both"], default="both")
+    args = parser.parse_args()
+    torch.set_flush_denormal(True)
+    rate = matmul_rate()
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; float32 matrix product "
+        f"{rate / 1e9:.1f} GFLOP/s"
+    )
+    tasks = ["cartpole", "panda"] if args.task == "both" else [args.task]
+    for task_name in tasks:
+        tic = time.perf_counter()
+        config, exp, start = setup(task_name)
+        params = list(exp.policy.parameters())
+        base = exp.loss._base_env
+        print(
+            f"\n{task_name}: P={base.num_paths} (pool {base.pool_size}) T={config.horizon} "
+            f"F={config.num_features} N={NUM_DATA[task_name]} D={exp.task.obs_dim} "
+            f"U={exp.task.action_dim} {config.dtype}, {config.safety} (set-up "
+            f"{time.perf_counter() - tic:.0f} s)"
+        )
+        times = {}
+        for name, kwargs in VARIANTS.items():
+            loss = PILCOLoss(
+                exp.actor, exp.model_env, horizon=config.horizon, mode=config.safety,
+                max_resample_attempts=config.max_resample_attempts, **kwargs,
+            )
+            optimizer = torch.optim.Adam(params, lr=1e-9)  # the step's work, the policy kept
+            step = policy_step(loss, optimizer, params, start, config.clip_norm)
+            tic = time.perf_counter()
+            step()  # the first call compiles, if anything does
+            first = time.perf_counter() - tic
+            times[name] = seconds = _timed(step, repeats=3)
+            gemm, pointwise = count_ops(step)
+            total = gemm + pointwise
+            print(
+                f"  {name:15s} {seconds * 1e3:7.1f} ms  (first call {first:5.1f} s)  "
+                f"{gemm / 1e6:6.1f} MFLOP matmul + {pointwise / 1e6:5.1f} M pointwise = "
+                f"{total / seconds / 1e9:5.2f} G/s, {100 * total / seconds / rate:4.1f} % of peak"
+            )
+        for name in list(VARIANTS)[1:]:
+            print(f"  env / {name} = {times['env'] / times[name]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
