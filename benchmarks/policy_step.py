@@ -14,8 +14,10 @@ defaults':
   the joint-limit clamp, rejection, float32.
 
 The GP is fitted for 5 L-BFGS iterations per output (a step's cost does not depend on the
-hyper-parameters' values): the cart-pole on transitions of its true dynamics under random
-forces, the Panda on a smooth synthetic map of its 14-D state and 7 actions around the start.
+hyper-parameters' values). The cart-pole's on transitions of its true dynamics under random
+forces, with random policy weights and feedback gains; the Panda's on real PyBullet episodes
+of a default run's episode-13 policy with exploration noise (``panda_data``), and that policy
+(no imagined trajectory is rejected, so no redraws).
 
 ``env`` is the rollout of commit 8fe72b8 and before (``PILCOLoss(rollout="env")``: TorchRL's
 ``env.rollout`` of the model env, :class:`~torchrl_safetraj.models.pathwise.GPSamplePaths`
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import torch
 from pathwise import _timed, cartpole_data
@@ -46,9 +49,11 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from torchrl_safetraj import PILCOLoss
 from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.evaluate import make_real_env
 from torchrl_safetraj.trainers.loop import build
 
 NUM_DATA = {"cartpole": 450, "panda": 1300}
+PANDA_FIXTURE = Path(__file__).parents[1] / "tests/models/data/panda_seed1_episode13.pt"
 VARIANTS = {  # name -> PILCOLoss options
     "env": {"rollout": "env"},
     "fused": {"rollout": "fused"},
@@ -56,18 +61,28 @@ VARIANTS = {  # name -> PILCOLoss options
 }
 
 
-def panda_data(n: int, task, seed: int = 0) -> TensorDict:
-    """A smooth synthetic map of the Panda's state and action, ``n`` transitions."""
-    g = torch.Generator().manual_seed(seed)
-    obs = task.init_mean + task.operating_std * torch.randn(n, task.obs_dim, generator=g)
-    low, high = task.action_low, task.action_high
-    act = low + (high - low) * torch.rand(n, task.action_dim, generator=g)
-    mix = 0.1 * torch.randn(task.obs_dim + task.action_dim, task.obs_dim, generator=g)
-    z = torch.cat([obs, act], -1)
-    nxt = obs + torch.tanh(z @ mix) + 0.01 * torch.randn(n, task.obs_dim, generator=g)
-    data = TensorDict(observation=obs, action=act, batch_size=[n])
-    data["next", "observation"] = nxt
-    return data.to(torch.float64)
+def panda_data(exp, n: int, seed: int = 0) -> TensorDict:
+    """``n`` real Panda transitions (PyBullet): the episode-13 policy of a default run
+    (``tests/models/data``) with Gaussian exploration of 0.03 rad on each residual."""
+    fixture = torch.load(PANDA_FIXTURE, weights_only=False)
+    exp.policy.load_state_dict(fixture["policy"])
+    env, g = make_real_env(exp.task), torch.Generator().manual_seed(seed)
+
+    def explore(td: TensorDict) -> TensorDict:
+        with torch.no_grad():
+            action = exp.actor(td.clone())["action"]
+        noise = 0.03 * torch.randn(action.shape, generator=g, dtype=action.dtype)
+        low, high = exp.task.action_limits(td["observation"].to(action.dtype))
+        return td.set("action", torch.clamp(action + noise, low, high))
+
+    parts, total = [], 0
+    env.set_seed(seed)
+    while total < n:
+        traj = env.rollout(exp.task.horizon, explore, break_when_any_done=True)
+        parts.append(traj.select("observation", "action", ("next", "observation")))
+        total += traj.shape[0]
+    env.close()
+    return torch.cat(parts)[:n].to(torch.float64)
 
 
 def setup(task_name: str):
@@ -78,15 +93,17 @@ def setup(task_name: str):
     exp = build(config)
     exp.collector.shutdown()
     n = NUM_DATA[task_name]
-    data = cartpole_data(n) if task_name == "cartpole" else panda_data(n, exp.task)
+    if task_name == "cartpole":
+        data = cartpole_data(n)
+        torch.manual_seed(0)
+        with torch.no_grad():  # weights and gains off zero, so every term of the step has work
+            exp.policy.weights.normal_(0.0, 0.3)
+            exp.policy.feedback.gain.normal_(0.0, 1.0)
+    else:
+        data = panda_data(exp, n)  # and the learned policy that collected it
     exp.model.fit(data)
     base = exp.loss._base_env
     base.resample()
-    torch.manual_seed(0)
-    with torch.no_grad():  # weights and gains off zero, so every term of the step has work
-        exp.policy.weights.normal_(0.0, 0.3)
-        if exp.policy.feedback is not None:
-            exp.policy.feedback.gain.normal_(0.0, 1.0)
     start = TensorDict(batch_size=[base.num_paths])
     if config.fixed_samples:
         p0 = exp.task.initial_distribution(dtype=base.dtype)
