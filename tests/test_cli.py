@@ -223,6 +223,13 @@ def test_existing_run_is_not_overwritten(capsys, tiny_run):
     assert tiny_run.metrics_path.read_bytes() == before
 
 
+def test_evaluate_refuses_a_ceiling_for_a_task_without_one(capsys, tiny_run):
+    line = assert_one_line_error(
+        capsys, ["evaluate", str(tiny_run.path), "--ceiling", "0.5"], "panda task only"
+    )
+    assert "ceiling=0.5 with task 'cartpole'" in line
+
+
 def test_bad_resume_folders(capsys, tmp_path, tiny_run):
     assert_one_line_error(
         capsys, ["train", "--resume", str(tmp_path / "missing")], "does not exist"

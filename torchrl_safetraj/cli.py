@@ -168,6 +168,13 @@ def _add_evaluate(commands) -> None:
         "--video", type=Path, metavar="FILE", help="write the first episode as a GIF or MP4"
     )
     evaluate.add_argument(
+        "--ceiling",
+        type=float,
+        metavar="H",
+        help="panda only: score and end the episodes at this ceiling height (m) instead of "
+        "the run's (default: the run's)",
+    )
+    evaluate.add_argument(
         "--perturb",
         action="store_true",
         help="run on a Panda that is not the training one (the paper's sim-to-real stand-in): "
@@ -353,6 +360,8 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
         raise ValueError(f"--episodes must be an integer >= 1, got {args.episodes}.")
     run = RunDir.open(args.run_dir)
     config = run.read_config()
+    if args.ceiling is not None:
+        config = dataclasses.replace(config, ceiling=args.ceiling).resolve()
     if args.video is not None:
         RunDir.check_new(args.video.parent / ".safetraj-video")  # writable, creates nothing
     from torchrl_safetraj.trainers.evaluate import evaluate_policy
@@ -390,6 +399,7 @@ def _evaluate_perturbed(args: argparse.Namespace, run: RunDir, task, actor) -> C
         _print_evaluation(run, results, None)
         report = {
             "perturbation": perturbation.to_dict(),
+            "ceiling": getattr(task, "ceiling", None),
             "seed": args.seed,
             "summary": summarise(results),
             "episodes": [{**r, "robot": b} for r, b in zip(results, robots, strict=True)],

@@ -124,6 +124,19 @@ def test_penalty_saturates_near_ceiling_and_vanishes_below(bullet):
     assert (penalty <= 0).all()
 
 
+@pytest.mark.parametrize("ceiling", [0.85, 0.5])
+def test_the_penalty_sits_a_tenth_of_a_metre_below_any_ceiling(bullet, ceiling):
+    task = get_task("panda", ceiling=ceiling)
+    states = _random_states(bullet, 300, seed=2)
+    z = task.end_effector_position(states)[:, 2]
+    penalty = task.penalty(states)[:, 0]
+    high, low = z > ceiling - 0.05, z < ceiling - 0.15
+    assert high.sum() > 10 and low.sum() > 10
+    assert (penalty[high] < -0.99).all() and (penalty[low] > -0.01).all()
+    explicit = make_panda_task(ceiling=ceiling, penalty_center=0.75)  # still settable
+    assert torch.allclose(explicit.penalty(states), get_task("panda").penalty(states))
+
+
 def test_reward_gradient_finite_and_matches_finite_differences():
     task = make_panda_task()
     # a pose with the end-effector near z = 0.75, where the penalty's gradient is large

@@ -52,7 +52,9 @@ DT = 12.0 / 50
 HORIZON = 50
 TARGET = (-0.4, 0.0, 0.3)
 CEILING = 0.85
-PENALTY_CENTER = 0.75
+#: the penalty's centre sits this far below the ceiling (the paper's 0.75 m under 0.85 m)
+PENALTY_OFFSET = 0.1
+PENALTY_CENTER = CEILING - PENALTY_OFFSET
 PENALTY_SLOPE = 100.0
 ACTION_BOUND = 0.15
 READY_POSE = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
@@ -263,7 +265,7 @@ def make_panda_task(
     *,
     target: Sequence[float] = TARGET,
     ceiling: float = CEILING,
-    penalty_center: float = PENALTY_CENTER,
+    penalty_center: float | None = None,
     penalty_slope: float = PENALTY_SLOPE,
     action_bound: float = ACTION_BOUND,
     init_q_std: float = 0.02,
@@ -274,7 +276,9 @@ def make_panda_task(
     Args:
         target: reach target ``p`` in the base frame (m).
         ceiling: violation when the end-effector's height is ``>= ceiling`` (m).
-        penalty_center: height where the penalty is ``−½`` (m).
+        penalty_center: height where the penalty is ``−½`` (m); default ``ceiling - 0.1``
+            (``PENALTY_OFFSET``), the paper's 0.75 m under its 0.85 m ceiling, so a lower
+            ceiling brings its penalty down with it.
         penalty_slope: steepness of the penalty sigmoid (1/m).
         action_bound: the residuals are bounded to ``[-action_bound, action_bound]`` rad.
         init_q_std: initial joint-position noise around :data:`READY_POSE` (rad).
@@ -303,6 +307,8 @@ def make_panda_task(
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value!r}.")
 
+    if penalty_center is None:
+        penalty_center = ceiling - PENALTY_OFFSET
     bound = torch.full((NUM_JOINTS,), float(action_bound))
     return PandaTask(
         name="panda",
