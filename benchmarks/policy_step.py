@@ -179,8 +179,12 @@ def main() -> None:
         times = {}
         for name, kwargs in VARIANTS.items():
             loss = PILCOLoss(
-                exp.actor, exp.model_env, horizon=config.horizon, mode=config.safety,
-                max_resample_attempts=config.max_resample_attempts, **kwargs,
+                exp.actor,
+                exp.model_env,
+                horizon=config.horizon,
+                mode=config.safety,
+                max_resample_attempts=config.max_resample_attempts,
+                **kwargs,
             )
             optimizer = torch.optim.Adam(params, lr=1e-9)  # the step's work, the policy kept
             step = policy_step(loss, optimizer, params, start, config.clip_norm)

@@ -27,14 +27,18 @@ T, P = 12, 6
 def fitted_gp(task, *, dtype=torch.float64, n=60, seed=0):
     """A GP on ``n`` random transitions around the task's start: real paths, real scores."""
     g = torch.Generator().manual_seed(seed)
-    obs = task.init_mean + task.operating_std.clamp_max(1.0) * torch.randn(n, task.obs_dim, generator=g)
+    obs = task.init_mean + task.operating_std.clamp_max(1.0) * torch.randn(
+        n, task.obs_dim, generator=g
+    )
     low, high = task.action_low, task.action_high
     act = low + (high - low) * torch.rand(n, task.action_dim, generator=g)
     noise = 0.05 * torch.randn(n, task.obs_dim, generator=g)
     nxt = obs + 0.1 * torch.tanh(obs) + 0.05 * act.sum(-1, keepdim=True) + noise
     data = TensorDict(observation=obs, action=act, batch_size=[n])
     data["next", "observation"] = nxt
-    gp = GPDynamics(task.obs_dim, task.action_dim, mean="linear" if task.name == "panda" else "zero")
+    gp = GPDynamics(
+        task.obs_dim, task.action_dim, mean="linear" if task.name == "panda" else "zero"
+    )
     return gp.fit(data.to(torch.float64)), dtype
 
 
@@ -62,7 +66,10 @@ def both(env, actor, horizon, start):
     fused = FusedRollout(env, actor).rollout(horizon, start.clone())
     torch.manual_seed(7)
     reference = env.rollout(
-        horizon, actor, auto_reset=False, tensordict=env.reset(start.clone()),
+        horizon,
+        actor,
+        auto_reset=False,
+        tensordict=env.reset(start.clone()),
         break_when_any_done=False,
     )
     return fused, reference
@@ -74,8 +81,9 @@ def both(env, actor, horizon, start):
 )
 def test_the_rollout_is_torchrls_key_for_key_and_value_for_value(task_name, decay, pool):
     task, env, actor = make_stack(task_name, decay=decay, pool=pool)
-    start = TensorDict(observation=task.initial_distribution(dtype=torch.float64).sample((P,)),
-                       batch_size=[P])
+    start = TensorDict(
+        observation=task.initial_distribution(dtype=torch.float64).sample((P,)), batch_size=[P]
+    )
     fused, reference = both(env, actor, T, start)
     assert fused.batch_size == reference.batch_size == (P, T)
     keys = set(reference.keys(True, True))
@@ -85,7 +93,9 @@ def test_the_rollout_is_torchrls_key_for_key_and_value_for_value(task_name, deca
         assert a.dtype == b.dtype and a.shape == b.shape, key
         if a.is_floating_point():
             # float64 round-off: the bound paths sum k v in another order (|v| up to about 100)
-            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12, msg=lambda m: f"{key}: {m}")
+            torch.testing.assert_close(
+                a, b, rtol=1e-10, atol=1e-12, msg=lambda m, key=key: f"{key}: {m}"
+            )
         else:
             assert torch.equal(a, b), key
 
@@ -101,7 +111,10 @@ def test_a_start_that_violates_stays_violated(box_task, make_linear_gp):
     )
     x0 = torch.tensor([[0.7, 0.0], [0.0, 0.0]], dtype=torch.float64)  # row 0 starts outside
     fused, reference = both(env, actor, 5, TensorDict(observation=x0, batch_size=[2]))
-    assert fused["next", "violated"][:, :, 0].tolist() == reference["next", "violated"][:, :, 0].tolist()
+    assert (
+        fused["next", "violated"][:, :, 0].tolist()
+        == reference["next", "violated"][:, :, 0].tolist()
+    )
     assert fused["next", "violated"][0].all() and fused["violated"][0].all()
 
 
@@ -109,8 +122,9 @@ def test_a_start_that_violates_stays_violated(box_task, make_linear_gp):
 @pytest.mark.parametrize("task_name", ["cartpole", "panda"])
 def test_the_loss_and_its_gradient_are_the_torchrl_rollouts(task_name, mode):
     task, env, actor = make_stack(task_name, decay=0.9)
-    start = TensorDict(observation=task.initial_distribution(dtype=torch.float64).sample((P,)),
-                       batch_size=[P])
+    start = TensorDict(
+        observation=task.initial_distribution(dtype=torch.float64).sample((P,)), batch_size=[P]
+    )
     results = []
     for rollout in ("fused", "env"):
         loss = PILCOLoss(actor, env, horizon=T, mode=mode, rollout=rollout)
@@ -130,7 +144,10 @@ def test_the_loss_and_its_gradient_are_the_torchrl_rollouts(task_name, mode):
 
 def test_the_redraws_of_rejection_are_the_torchrl_rollouts(box_task, make_linear_gp):
     # draw 0 violates on every path, draw 1 on none: the loss must redraw once either way
-    far, still = torch.full((3, 2), 0.2, dtype=torch.float64), torch.zeros(3, 2, dtype=torch.float64)
+    far, still = (
+        torch.full((3, 2), 0.2, dtype=torch.float64),
+        torch.zeros(3, 2, dtype=torch.float64),
+    )
     counts = []
     for rollout in ("fused", "env"):
         gp = make_linear_gp([far, still])
@@ -197,10 +214,14 @@ def test_a_policy_that_fails_to_compile_runs_eagerly_with_one_warning(monkeypatc
 
     monkeypatch.setattr(fused_rollout.torch, "compile", broken_compile)
     task, env, actor = make_stack("cartpole")
-    start = TensorDict(observation=task.initial_distribution(dtype=torch.float64).sample((P,)),
-                       batch_size=[P])
+    start = TensorDict(
+        observation=task.initial_distribution(dtype=torch.float64).sample((P,)), batch_size=[P]
+    )
     loss = PILCOLoss(actor, env, horizon=T, compile_policy=True)
-    with pytest.warns(RuntimeWarning, match=r"compile of RBFPolicy failed \(RuntimeError: no C\+\+ compiler\); it runs eagerly"):
+    with pytest.warns(
+        RuntimeWarning,
+        match=r"compile of RBFPolicy failed \(RuntimeError: no C\+\+ compiler\); it runs eagerly",
+    ):
         torch.manual_seed(3)
         out = loss(start.clone())
     reference = PILCOLoss(actor, env, horizon=T, rollout="env")
@@ -215,8 +236,9 @@ def test_a_policy_that_fails_to_compile_runs_eagerly_with_one_warning(monkeypatc
 
 def test_the_compiled_policy_gives_the_loss_and_gradient_to_float32_round_off():
     task, env, actor = make_stack("cartpole", dtype=torch.float32)
-    start = TensorDict(observation=task.initial_distribution(dtype=torch.float32).sample((P,)),
-                       batch_size=[P])
+    start = TensorDict(
+        observation=task.initial_distribution(dtype=torch.float32).sample((P,)), batch_size=[P]
+    )
     results = []
     for kwargs in ({"compile_policy": True}, {"rollout": "env"}):
         loss = PILCOLoss(actor, env, horizon=T, mode="penalty", **kwargs)
@@ -224,8 +246,12 @@ def test_the_compiled_policy_gives_the_loss_and_gradient_to_float32_round_off():
         torch.manual_seed(3)
         out = loss(start.clone())
         out["loss_objective"].backward()
-        results.append((out["loss_objective"], torch.cat([p.grad.flatten() for p in actor.parameters()])))
+        results.append(
+            (out["loss_objective"], torch.cat([p.grad.flatten() for p in actor.parameters()]))
+        )
     (compiled, compiled_grad), (reference, reference_grad) = results
     torch.testing.assert_close(compiled, reference, rtol=1e-5, atol=1e-6)
     assert reference_grad.abs().max() > 1e-3
-    torch.testing.assert_close(compiled_grad, reference_grad, rtol=1e-4, atol=1e-5 * reference_grad.abs().max().item())
+    torch.testing.assert_close(
+        compiled_grad, reference_grad, rtol=1e-4, atol=1e-5 * reference_grad.abs().max().item()
+    )

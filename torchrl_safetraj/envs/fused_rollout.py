@@ -40,7 +40,6 @@ from torch import Tensor, nn
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.base import NEXT_OBSERVATION
 from torchrl_safetraj.transforms.gradient import GradientDecay
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
@@ -222,7 +221,11 @@ class FusedRollout:
             violation = transform._violation(raw)
             violated = torch.cummax(violation | reset.get(violated_key).unsqueeze(1), dim=1)[0]
             following.update(
-                {violation_key: violation, violated_key: violated, cost_key: violation.to(raw.dtype)}
+                {
+                    violation_key: violation,
+                    violated_key: violated,
+                    cost_key: violation.to(raw.dtype),
+                }
             )
             for key in (violation_key, violated_key, cost_key):
                 current.set(key, _shift(reset.get(key), following.get(key)))

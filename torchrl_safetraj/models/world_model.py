@@ -187,7 +187,9 @@ class PathwiseWorldModel(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs_key, action_key, path_key = self.in_keys
         path_id = tensordict.get(path_key) if self.mode == "sample" else None
-        following = self.next_observation(tensordict.get(obs_key), tensordict.get(action_key), path_id)
+        following = self.next_observation(
+            tensordict.get(obs_key), tensordict.get(action_key), path_id
+        )
         tensordict.set(self.out_keys[0], following)
         return tensordict
 
