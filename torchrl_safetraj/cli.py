@@ -15,14 +15,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import yaml
-
-from torchrl_safetraj.trainers import sweep
+from torchrl_safetraj.trainers import setup, sweep
 from torchrl_safetraj.trainers.config import (
     DTYPES,
     GP_MEANS,
@@ -39,16 +38,6 @@ from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 #: options that may change when a run is resumed (all others must match the saved run);
 #: a larger ``episodes`` extends it.
-RESUMABLE = (
-    "episodes",
-    "wandb",
-    "logger",
-    "video",
-    "progress",
-    "threads",
-    "checkpoint_interval",
-    "compile_policy",
-)
 _CHOICES = {
     "safety": SAFETY_MODES,
     "wandb": WANDB_MODES,
@@ -140,7 +129,7 @@ def _add_train(commands) -> None:
         metavar="RUN_DIR",
         help="continue the run in RUN_DIR from its newest checkpoint, or extend it with a "
         "larger --episodes (options other than "
-        f"{', '.join('--' + name.replace('_', '-') for name in RESUMABLE)} must match the "
+        f"{', '.join('--' + name.replace('_', '-') for name in setup.RESUMABLE)} must match the "
         "saved run)",
     )
     _add_config_options(train)
@@ -211,6 +200,111 @@ def _add_certify(commands) -> None:
     )
 
 
+def _add_sweep(commands) -> None:
+    """``sweep``: every ``train`` option, with ``--safety`` taking several modes and
+    ``--seeds`` several seeds."""
+    sweep = commands.add_parser(
+        "sweep",
+        help="run the runs of several safety modes and seeds at once, on Ray",
+        description="Runs one `safetraj train` run per safety mode and seed as Ray tasks (one "
+        "CPU each), writing the run folders OUTPUT_DIR/<task>-<safety>-seed<S>, "
+        "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
+        conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
+    )
+    _add_config_options(sweep)
+    sweep.add_argument(
+        "--safety",
+        nargs="+",
+        choices=SAFETY_MODES,
+        default=list(SAFETY_MODES),
+        metavar="MODE",
+        help=f"safety modes, one run per mode and seed; of {', '.join(SAFETY_MODES)} "
+        "(default: all three)",
+    )
+    sweep.add_argument(
+        "--seeds",
+        "--seed",
+        nargs="+",
+        required=True,
+        metavar="SEEDS",
+        help="seeds: ranges and lists such as 0-7, 0,3,5 or 0 1 2",
+    )
+    sweep.add_argument(
+        "--output-dir",
+        required=True,
+        metavar="DIR",
+        help="the sweep folder: run folders, summary.csv and plots.png",
+    )
+    sweep.add_argument(
+        "--threads",
+        type=int,
+        default=argparse.SUPPRESS,
+        metavar="THREADS",
+        help="torch threads per run, and the CPUs its Ray task asks for (default: 1)",
+    )
+    sweep.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=argparse.SUPPRESS,
+        help="each run's own progress bars (default: off; the sweep has one bar over runs)",
+    )
+    sweep.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="YAML file of train options; command-line options override it",
+    )
+    sweep.add_argument(
+        "--address",
+        metavar="ADDRESS",
+        help="Ray cluster to run on: auto or HOST:PORT (default: a local Ray on this machine)",
+    )
+    sweep.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a sweep: run only the unfinished runs, each from its last checkpoint "
+        "(give the options the sweep started with)",
+    )
+
+
+def _sweep(args: argparse.Namespace) -> Callable[[], int]:
+    """Validates the sweep and connects to Ray; the runs create their folders.
+
+    Returns:
+        The function that runs the sweep and returns the exit code (0: every run finished).
+
+    Raises:
+        ValueError: on bad input, or without Ray; nothing is created.
+    """
+    options = {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(TrainConfig)
+        if hasattr(args, field.name) and field.name != "output_dir"
+    }
+    if args.config is not None:
+        options = {**setup.read_config_file(args.config), **options}
+    options.setdefault("progress", False)  # per-run bars of parallel runs would interleave
+    if options.get("threads") is None:
+        options["threads"] = 1  # one torch thread per run, and a Ray task takes a CPU per thread
+    plan = sweep.plan_sweep(
+        options,
+        safety=args.safety,
+        seeds=sweep.parse_seeds(args.seeds),
+        output_dir=args.output_dir,
+        resume=args.resume,
+    )
+    shutdown = sweep.connect(args.address)
+    output_dir = Path(os.path.abspath(args.output_dir))
+
+    def execute() -> int:
+        try:
+            return sweep.run_sweep(plan, output_dir)
+        finally:
+            shutdown()
+
+    return execute
+
+
 def _add_plot(commands) -> None:
     plot = commands.add_parser(
         "plot",
@@ -243,74 +337,10 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 # -- train ------------------------------------------------------------------------------
-def _read_config_file(path: Path) -> dict:
-    try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
-    except OSError as err:
-        raise ValueError(f"cannot read config file {path}: {err.strerror}.") from None
-    except yaml.YAMLError as err:
-        problem = str(err).splitlines()[0]
-        raise ValueError(f"config file {path} is not valid YAML: {problem}.") from None
-    data = {} if data is None else data
-    if not isinstance(data, dict):
-        raise ValueError(f"config file {path} must hold a mapping of option: value.")
-    return {str(key).replace("-", "_"): value for key, value in data.items()}
-
-
 def prepare_train(args: argparse.Namespace) -> tuple[TrainConfig, RunDir, bool]:
-    """Validates everything and creates (or opens) the run folder; nothing before.
-
-    The run folder is returned locked (:meth:`RunDir.lock`). On resume, a larger
-    ``--episodes`` extends the run, and changed options of :data:`RESUMABLE` are saved to
-    its ``config.yaml``.
-
-    Returns:
-        ``(config, run folder, resume)``.
-
-    Raises:
-        ValueError: on any bad input (another process writing the folder included), with
-            nothing created or changed.
-    """
-    given = {
-        field.name: getattr(args, field.name)
-        for field in dataclasses.fields(TrainConfig)
-        if hasattr(args, field.name)
-    }
-    if args.config is not None:
-        given = {**_read_config_file(args.config), **given}
-    if args.resume is None:
-        config = TrainConfig.from_dict(given, source="options").resolve()
-        return config, RunDir.create(config.run_dir, config), False  # validates first
-    run = RunDir.open(args.resume)
-    run.check_metrics_columns()
-    saved = run.read_config()
-    for name, value in given.items():
-        if name in RESUMABLE or name == "output_dir":
-            continue
-        if value != getattr(saved, name):
-            what = "from another task" if name == "task" else "different"
-            raise ValueError(
-                f"resume folder {run.path} is {what}: it was trained with {name}="
-                f"{getattr(saved, name)!r}, got {value!r}."
-            )
-    overrides = {name: given[name] for name in RESUMABLE if name in given}
-    config = dataclasses.replace(saved, **overrides).resolve()
-    run.lock()  # a second writer stops here
-    try:
-        policy_done = run.episodes_done() - config.random_episodes
-        if policy_done > config.episodes:
-            raise ValueError(
-                f"resume folder {run.path} has already run {policy_done} policy episodes; "
-                f"--episodes must be at least {policy_done} (more extends the run), got "
-                f"{config.episodes}."
-            )
-        if config != saved:
-            run.write_config(config)
-    except BaseException:
-        run.unlock()
-        raise
-    return config, run, True
+    """:func:`~torchrl_safetraj.trainers.setup.prepare_train` of ``safetraj train``'s
+    arguments: the options given, ``--config`` and ``--resume``."""
+    return setup.prepare_train(vars(args), config_file=args.config, resume=args.resume)
 
 
 def _train(args: argparse.Namespace) -> Callable[[], int]:
@@ -495,7 +525,7 @@ COMMANDS = {
     "evaluate": (_add_evaluate, _evaluate),
     "certify": (_add_certify, _certify),
     "plot": (_add_plot, _plot),
-    "sweep": (sweep.add_sweep_command, sweep.prepare_sweep),
+    "sweep": (_add_sweep, _sweep),
 }
 
 
@@ -531,4 +561,4 @@ def _main(argv: Sequence[str] | None) -> int:
         return 130
 
 
-__all__ = ["COMMANDS", "RESUMABLE", "main", "make_parser", "prepare_train"]
+__all__ = ["COMMANDS", "main", "make_parser", "prepare_train"]

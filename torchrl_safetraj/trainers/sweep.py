@@ -24,7 +24,6 @@ most what it did since its newest checkpoint). Ray is an optional dependency (``
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import logging
@@ -35,8 +34,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from torchrl_safetraj.trainers.config import SAFETY_MODES, TrainConfig
+from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.setup import RESUMABLE, prepare_train
 
 #: columns of ``summary.csv``, one row per run.
 SUMMARY_COLUMNS = (
@@ -53,116 +53,6 @@ SUMMARY_COLUMNS = (
 )
 #: the one-line error of ``safetraj sweep`` without Ray.
 NO_RAY = 'safetraj sweep needs Ray: pip install "torchrl-safetraj[sweep]" (or pip install ray).'
-
-
-# -- the command line -----------------------------------------------------------------------
-def add_sweep_command(commands: argparse._SubParsersAction) -> None:
-    """Adds ``sweep`` to the ``safetraj`` sub-commands: every ``train`` option, with
-    ``--safety`` taking several modes and ``--seeds`` several seeds."""
-    from torchrl_safetraj.cli import _add_config_options
-
-    sweep = commands.add_parser(
-        "sweep",
-        help="run the runs of several safety modes and seeds at once, on Ray",
-        description="Runs one `safetraj train` run per safety mode and seed as Ray tasks (one "
-        "CPU each), writing the run folders OUTPUT_DIR/<task>-<safety>-seed<S>, "
-        "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
-        conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
-    )
-    _add_config_options(sweep)
-    sweep.add_argument(
-        "--safety",
-        nargs="+",
-        choices=SAFETY_MODES,
-        default=list(SAFETY_MODES),
-        metavar="MODE",
-        help=f"safety modes, one run per mode and seed; of {', '.join(SAFETY_MODES)} "
-        "(default: all three)",
-    )
-    sweep.add_argument(
-        "--seeds",
-        "--seed",
-        nargs="+",
-        required=True,
-        metavar="SEEDS",
-        help="seeds: ranges and lists such as 0-7, 0,3,5 or 0 1 2",
-    )
-    sweep.add_argument(
-        "--output-dir",
-        required=True,
-        metavar="DIR",
-        help="the sweep folder: run folders, summary.csv and plots.png",
-    )
-    sweep.add_argument(
-        "--threads",
-        type=int,
-        default=argparse.SUPPRESS,
-        metavar="THREADS",
-        help="torch threads per run, and the CPUs its Ray task asks for (default: 1)",
-    )
-    sweep.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=argparse.SUPPRESS,
-        help="each run's own progress bars (default: off; the sweep has one bar over runs)",
-    )
-    sweep.add_argument(
-        "--config",
-        type=Path,
-        metavar="FILE",
-        help="YAML file of train options; command-line options override it",
-    )
-    sweep.add_argument(
-        "--address",
-        metavar="ADDRESS",
-        help="Ray cluster to run on: auto or HOST:PORT (default: a local Ray on this machine)",
-    )
-    sweep.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue a sweep: run only the unfinished runs, each from its last checkpoint "
-        "(give the options the sweep started with)",
-    )
-
-
-def prepare_sweep(args: argparse.Namespace) -> Callable[[], int]:
-    """Validates the sweep and connects to Ray; the runs create their folders.
-
-    Returns:
-        The function that runs the sweep and returns the exit code (0: every run finished).
-
-    Raises:
-        ValueError: on bad input, or without Ray; nothing is created.
-    """
-    options = {
-        field.name: getattr(args, field.name)
-        for field in dataclasses.fields(TrainConfig)
-        if hasattr(args, field.name) and field.name != "output_dir"
-    }
-    if args.config is not None:
-        from torchrl_safetraj.cli import _read_config_file
-
-        options = {**_read_config_file(args.config), **options}
-    options.setdefault("progress", False)  # per-run bars of parallel runs would interleave
-    if options.get("threads") is None:
-        options["threads"] = 1  # one torch thread per run, and a Ray task takes a CPU per thread
-    plan = plan_sweep(
-        options,
-        safety=args.safety,
-        seeds=parse_seeds(args.seeds),
-        output_dir=args.output_dir,
-        resume=args.resume,
-    )
-    shutdown = connect(args.address)
-    output_dir = Path(os.path.abspath(args.output_dir))
-
-    def execute() -> int:
-        try:
-            return run_sweep(plan, output_dir)
-        finally:
-            shutdown()
-
-    return execute
 
 
 # -- the grid -------------------------------------------------------------------------------
@@ -259,8 +149,6 @@ def plan_sweep(
 
 
 def _action(config: TrainConfig, *, resume: bool) -> str:
-    from torchrl_safetraj.cli import RESUMABLE
-
     run = RunDir(config.run_dir)
     if not run.path.is_dir() or all(p.name == ".lock" for p in run.path.iterdir()):
         RunDir.check_new(run.path)  # a folder can be made there (a lone .lock is no run)
@@ -332,7 +220,6 @@ def train_run(config: dict, action: str) -> dict:
     Returns:
         The run's :func:`run_summary`.
     """
-    from torchrl_safetraj.cli import prepare_train
     from torchrl_safetraj.trainers.loop import Run  # it sets torch's threads to config.threads
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)
@@ -344,7 +231,7 @@ def train_run(config: dict, action: str) -> dict:
         run.write_config(resolved)
     else:  # what safetraj train [--resume RUN_DIR] does: validate, lock, create or open
         resume = None if action == "start" else Path(resolved.run_dir)
-        resolved, run, _ = prepare_train(argparse.Namespace(config=None, resume=resume, **config))
+        resolved, run, _ = prepare_train(config, resume=resume)
     Run(resolved, run, resume=action == "resume").train()
     return run_summary(resolved)
 
@@ -505,12 +392,10 @@ __all__ = [
     "NO_RAY",
     "SUMMARY_COLUMNS",
     "PlannedRun",
-    "add_sweep_command",
     "connect",
     "open_runs",
     "parse_seeds",
     "plan_sweep",
-    "prepare_sweep",
     "run_summary",
     "run_sweep",
     "train_run",

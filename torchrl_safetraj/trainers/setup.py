@@ -1,0 +1,115 @@
+"""Setting a run up: a config from options and a config file, its folder created or reopened.
+
+Shared by ``safetraj train`` and ``safetraj sweep`` (and any script that starts runs): the
+config file's format, the options a resumed run may change (:data:`RESUMABLE`) and the checks
+that refuse anything else, before a folder is created or changed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.run_dir import RunDir
+
+#: options a resumed run may change (the rest must match its ``config.yaml``)
+RESUMABLE = (
+    "episodes",
+    "wandb",
+    "logger",
+    "video",
+    "progress",
+    "threads",
+    "checkpoint_interval",
+    "compile_policy",
+)
+
+
+def read_config_file(path: str | Path) -> dict:
+    """The options of a YAML config file (``option: value``, dashes or underscores).
+
+    Raises:
+        ValueError: if the file cannot be read or is not a mapping.
+    """
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except OSError as err:
+        raise ValueError(f"cannot read config file {path}: {err.strerror}.") from None
+    except yaml.YAMLError as err:
+        problem = str(err).splitlines()[0]
+        raise ValueError(f"config file {path} is not valid YAML: {problem}.") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} must hold a mapping of option: value.")
+    return {str(key).replace("-", "_"): value for key, value in data.items()}
+
+
+def prepare_train(
+    options: dict[str, Any],
+    *,
+    config_file: str | Path | None = None,
+    resume: str | Path | None = None,
+) -> tuple[TrainConfig, RunDir, bool]:
+    """Validates everything and creates (or opens) the run folder; nothing before.
+
+    Args:
+        options: ``TrainConfig`` fields given explicitly (they override ``config_file``).
+        config_file: a YAML file of options (:func:`read_config_file`).
+        resume: a run folder to continue instead of creating one; then ``options`` other
+            than :data:`RESUMABLE` (and ``output_dir``) must match its config.
+
+    The run folder is returned locked (:meth:`RunDir.lock`). On resume, a larger
+    ``episodes`` extends the run, and changed options of :data:`RESUMABLE` are saved to
+    its ``config.yaml``.
+
+    Returns:
+        ``(config, run folder, resume)``.
+
+    Raises:
+        ValueError: on any bad input (another process writing the folder included), with
+            nothing created or changed.
+    """
+    fields = {field.name for field in dataclasses.fields(TrainConfig)}
+    given = {name: value for name, value in options.items() if name in fields}
+    if config_file is not None:
+        given = {**read_config_file(config_file), **given}
+    if resume is None:
+        config = TrainConfig.from_dict(given, source="options").resolve()
+        return config, RunDir.create(config.run_dir, config), False  # validates first
+    run = RunDir.open(resume)
+    run.check_metrics_columns()
+    saved = run.read_config()
+    for name, value in given.items():
+        if name in RESUMABLE or name == "output_dir":
+            continue
+        if value != getattr(saved, name):
+            what = "from another task" if name == "task" else "different"
+            raise ValueError(
+                f"resume folder {run.path} is {what}: it was trained with {name}="
+                f"{getattr(saved, name)!r}, got {value!r}."
+            )
+    overrides = {name: given[name] for name in RESUMABLE if name in given}
+    config = dataclasses.replace(saved, **overrides).resolve()
+    run.lock()  # a second writer stops here
+    try:
+        policy_done = run.episodes_done() - config.random_episodes
+        if policy_done > config.episodes:
+            raise ValueError(
+                f"resume folder {run.path} has already run {policy_done} policy episodes; "
+                f"--episodes must be at least {policy_done} (more extends the run), got "
+                f"{config.episodes}."
+            )
+        if config != saved:
+            run.write_config(config)
+    except BaseException:
+        run.unlock()
+        raise
+    return config, run, True
+
+
+__all__ = ["RESUMABLE", "prepare_train", "read_config_file"]
