@@ -470,6 +470,33 @@ def test_an_episode_with_nan_observations_stops_the_run_naming_it(tmp_path, monk
     assert not [p for p in run.path.iterdir() if p.name.startswith(".checkpoint")]
 
 
+class EndAtOnce(Transform):
+    """A real TorchRL transform that ends every episode after its first step."""
+
+    def _step(self, tensordict, next_tensordict):
+        for key in ("terminated", "done"):
+            next_tensordict.set(key, torch.ones_like(next_tensordict.get(key)))
+        return next_tensordict
+
+
+def test_a_warm_up_too_short_for_a_fit_stops_the_run_saying_what_to_change(tmp_path, monkeypatch):
+    def one_step_env(task, **kwargs):  # TEST MOCK: the real env, each episode one step long
+        env = make_real_env(task, **kwargs)
+        env.append_transform(EndAtOnce())
+        return env
+
+    monkeypatch.setattr(loop, "make_real_env", one_step_env)
+    config = tiny_config(tmp_path, random_episodes=1, episodes=1)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    with pytest.raises(
+        RunError,
+        match=r"the 1 random episode\(s\) gave 1 real transition\(s\) .* fewer than the 2 the "
+        r"model's first fit needs; start the run again with more --random-episodes",
+    ):
+        session.train()
+    assert session.run.read_metrics() == []
+
+
 def test_resume_with_more_episodes_extends_a_finished_run(finished, tmp_path):
     config, run, session, _, rows = finished
     copy = RunDir(shutil.copytree(run.path, tmp_path / "copy"))

@@ -97,6 +97,10 @@ class Experiment:
     state: RunState
 
 
+#: transitions the first model fit needs (``transition_pairs``)
+_MIN_TRANSITIONS = 2
+
+
 def build(config: TrainConfig) -> Experiment:
     """Builds the components of a run from a resolved config (no files are touched).
 
@@ -588,8 +592,17 @@ class Run:
     # -- hook callbacks ------------------------------------------------------------------
     def _check_episode(self, batch: TensorDictBase) -> None:
         """Refuses a real episode with non-finite observations or rewards (nothing of it
-        is stored, logged or checkpointed)."""
+        is stored, logged or checkpointed), and a warm-up that leaves the model fewer than
+        the 2 transitions a fit needs (random episodes end at their first violation)."""
         state = self.exp.state
+        data = len(self.exp.replay_buffer) + batch.shape[0]
+        if state.episodes_done + 1 == state.random_episodes and data < _MIN_TRANSITIONS:
+            raise RunError(
+                f"the {state.random_episodes} random episode(s) gave {data} real "
+                f"transition(s) (an episode ends at its first violation), fewer than the "
+                f"{_MIN_TRANSITIONS} the model's first fit needs; start the run again with more "
+                f"--random-episodes (or a constraint the start states keep)"
+            )
         for key in ("observation", ("next", "observation"), ("next", "reward")):
             values = batch.get(key)
             bad = ~torch.isfinite(values.reshape(values.shape[0], -1)).all(-1)
