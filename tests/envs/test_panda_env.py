@@ -234,3 +234,18 @@ def test_the_task_action_limits_keep_the_wrist_off_its_stop(env):
     assert final["raw"] == pytest.approx(env.joint_upper[6], abs=1e-3)  # on the stop
     assert final["limited"] == pytest.approx(JOINT_UPPER[6], abs=0.01)  # short of it
     assert final["limited"] < env.joint_upper[6] - 0.05
+
+
+def test_the_low_ceiling_variant_binds_at_its_documented_height():
+    from torchrl_safetraj.tasks.panda import BINDING_CEILING, PENALTY_OFFSET
+
+    env = gym.make("SafePandaReachLowCeiling-v0")
+    task = env.unwrapped.task
+    assert task.ceiling == BINDING_CEILING == 0.52
+    obs, _ = env.reset(seed=0)
+    x = torch.as_tensor(obs, dtype=torch.float64)
+    z = task.end_effector_position(x)[2].item()
+    assert 0.45 < z < BINDING_CEILING  # the start keeps the constraint...
+    # ...inside the penalty's rise, centred 0.1 m under the ceiling
+    assert task.penalty(x).item() < -0.5 and BINDING_CEILING - PENALTY_OFFSET < z
+    env.close()

@@ -52,6 +52,10 @@ DT = 12.0 / 50
 HORIZON = 50
 TARGET = (-0.4, 0.0, 0.3)
 CEILING = 0.85
+#: a ceiling that binds: 3.3 cm above the ready pose's end-effector (0.487 m), above all but
+#: 0.2 % of the start states, under the peak of 43 of 50 random episodes, while the reach the
+#: defaults learn under 0.85 m peaks at 0.47-0.51 m (docs/panda_model.md, "A ceiling that binds")
+BINDING_CEILING = 0.52
 #: the penalty's centre sits this far below the ceiling (the paper's 0.75 m under 0.85 m)
 PENALTY_OFFSET = 0.1
 PENALTY_CENTER = CEILING - PENALTY_OFFSET
