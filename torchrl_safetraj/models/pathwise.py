@@ -119,24 +119,19 @@ class _PathEvaluation(torch.autograd.Function):
     Jacobian ``(d delta / d z)^T`` ``(B, E, D)`` from the tensors it already holds and keeps
     only that, so the backward is one small batched product and a step saves ``B E D`` numbers
     (autograd would keep the distances, the exponentials and the products). Rows are evaluated
-    in chunks of ``paths.rows_per_chunk``, so the gathered bases stay within ``_EVAL_SCRATCH``.
+    in chunks of ``step`` rows, each by the :class:`BoundPaths` that ``bind(rows)`` gives for
+    that slice, so the gathered tensors of one chunk at a time stay within ``_EVAL_SCRATCH``.
     """
 
     @staticmethod
-    def forward(ctx, z, path_id, paths):
+    def forward(ctx, z, bind, step):
         with_jacobian = ctx.needs_input_grad[0]
-        z_aug = nn.functional.pad(z, (0, 1), value=1.0)  # [z, 1]
         deltas, jacobians = [], []
-        step = paths.rows_per_chunk
         for start in range(0, max(z.shape[0], 1), step):
-            z_rows, id_rows = z_aug[start : start + step], path_id[start : start + step]
-            prior, minus_prior_jac = paths._prior(z_rows, id_rows, with_jacobian)
-            update, update_jac = paths._update(z_rows, id_rows, with_jacobian)
-            mean = torch.addmm(paths.target_mean, z[start : start + step], paths.mean_weight_t)
-            deltas.append(prior.add_(update.t()).add_(mean))
-            if with_jacobian:
-                jac = update_jac.permute(1, 2, 0).sub_(minus_prior_jac)  # (B, E, D)
-                jacobians.append(jac.add_(paths.mean_weight_t))
+            rows = slice(start, start + step)
+            delta, jacobian = bind(rows)._evaluate(z[rows], with_jacobian=with_jacobian)
+            deltas.append(delta)
+            jacobians.append(jacobian)
         if with_jacobian:
             ctx.save_for_backward(_cat(jacobians))
         return _cat(deltas)
@@ -232,50 +227,14 @@ class GPSamplePaths(nn.Module):
         self._check_inputs(observation, action, path_id)
         z = torch.cat([observation, action], dim=-1)
         try:
-            return _PathEvaluation.apply(z, path_id, self)
+            return _PathEvaluation.apply(
+                z, lambda rows: BoundPaths(self, path_id[rows], checked=True), self.rows_per_chunk
+            )
         except IndexError as err:
             raise IndexError(
                 f"path_id must lie in [0, {self.num_paths}) for {self.num_paths} sampled paths; "
                 "draw more paths with sample_paths(num_paths=...) or fix the ids."
             ) from err
-
-    # -- the two terms of a path at z_aug = [z, 1], each with its Jacobian if asked --
-    def _prior(self, z_aug: Tensor, path_id: Tensor, with_jacobian: bool):
-        """``sum_f w cos(omega . z + b)``, ``(B, D)``, and minus its Jacobian ``(B, E, D)`` (or None)."""
-        weights = self.prior_weights.index_select(0, path_id)  # (B, D, F)
-        if self.shared_basis:
-            basis = self.basis[0]  # (E + 1, D*F)
-            arg = z_aug @ basis
-        else:
-            basis = self.basis.index_select(0, path_id)  # (B, E + 1, D*F)
-            arg = torch.bmm(z_aug.unsqueeze(1), basis)
-        prior = torch.cos(arg).view_as(weights).mul_(weights).sum(-1)  # products in place
-        if not with_jacobian:
-            return prior, None
-        sin_w = arg.sin_().view_as(weights).mul_(weights)  # -d prior / d arg, (B, D, F)
-        freq = basis[..., :-1, :].unflatten(-1, weights.shape[1:])  # ([B,] E, D, F)
-        if self.shared_basis:  # one GEMM per output
-            return prior, torch.bmm(sin_w.transpose(0, 1), freq.permute(1, 2, 0)).permute(1, 2, 0)
-        return prior, freq.mul_(sin_w.unsqueeze(1)).sum(-1)  # in place on the gathered copy
-
-    def _update(self, z_aug: Tensor, path_id: Tensor, with_jacobian: bool):
-        """``sum_s k(a_d(z), X_ds) v_pds``, ``(D, B)``, and its Jacobian ``(D, B, E)`` (or None).
-
-        ``[a, 1, |a|^2 + 1] @ support_aug`` is the kernel's exponent ``-|a - X_ds|^2 / 2`` in
-        base 2, one GEMM.
-        """
-        a_one = torch.addcmul(self.input_offset, z_aug, self.input_scale)  # [a_d(z), 1]
-        a_aug = torch.cat([a_one, torch.linalg.vecdot(a_one, a_one).unsqueeze(-1)], dim=-1)
-        weighted = torch.bmm(a_aug, self.support_aug).exp2_()  # k(a, X), (D, B, S)
-        weighted.mul_(self.update_weights.index_select(1, path_id))  # k(a, X) * v
-        update = weighted.sum(-1)
-        if not with_jacobian:
-            return update, None
-        # d update / d a = sum_s k v (X_s - a); (X^T (k v)^T)^T is the fast GEMM shape
-        dim = self.support_t.shape[1]
-        jac_a = torch.bmm(self.support_t, weighted.transpose(1, 2)).transpose(1, 2)
-        jac_a.addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
-        return update, jac_a.mul_(self.input_scale[..., :dim])
 
     def bind(self, path_id: Tensor) -> BoundPaths:
         """These paths for rows ``path_id`` ``(B,)``, fixed for a whole rollout: the rows'
@@ -311,23 +270,6 @@ class GPSamplePaths(nn.Module):
             )
 
 
-class _BoundEvaluation(torch.autograd.Function):
-    """:class:`_PathEvaluation` on pre-gathered rows, with its Jacobian formed in the forward."""
-
-    @staticmethod
-    def forward(ctx, z, bound):
-        delta, jacobian_t = bound._evaluate(z, with_jacobian=ctx.needs_input_grad[0])
-        if jacobian_t is not None:
-            ctx.save_for_backward(jacobian_t)
-        return delta
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out):
-        (jacobian_t,) = ctx.saved_tensors
-        return torch.bmm(jacobian_t, grad_out.unsqueeze(-1)).squeeze(-1), None
-
-
 class BoundPaths:
     """:class:`GPSamplePaths` bound to the path ids of ``B`` rows: a rollout's dynamics.
 
@@ -354,20 +296,24 @@ class BoundPaths:
         True
     """
 
-    def __init__(self, paths: GPSamplePaths, path_id: Tensor) -> None:
+    def __init__(self, paths: GPSamplePaths, path_id: Tensor, *, checked: bool = False) -> None:
         rows = path_id.shape[0] if path_id.dim() == 1 else -1
         if path_id.dtype != torch.int64 or rows < 0:
             raise ValueError(
                 f"bind: path_id must be an int64 tensor of shape (B,), got dtype {path_id.dtype} "
                 f"and shape {tuple(path_id.shape)}."
             )
-        if rows and not bool(((path_id >= 0) & (path_id < paths.num_paths)).all()):
+        # ``checked``: the rows of one evaluation (GPSamplePaths.forward), gathered without a
+        # look at the values; an id out of range raises IndexError in the gather
+        if not checked and rows and not bool(((path_id >= 0) & (path_id < paths.num_paths)).all()):
             raise IndexError(
                 f"path_id must lie in [0, {paths.num_paths}) for {paths.num_paths} sampled paths; "
                 "draw more paths with sample_paths(num_paths=...) or fix the ids."
             )
-        identity = rows == paths.num_paths and torch.equal(
-            path_id, torch.arange(rows, device=path_id.device)
+        identity = (
+            not checked
+            and rows == paths.num_paths
+            and torch.equal(path_id, torch.arange(rows, device=path_id.device))
         )
 
         def rows_of(tensor: Tensor, dim: int) -> Tensor:
@@ -407,7 +353,8 @@ class BoundPaths:
                 f"BoundPaths: observation and action must be {paths.dtype} like the paths, got "
                 f"{observation.dtype} and {action.dtype}."
             )
-        return _BoundEvaluation.apply(torch.cat([observation, action], dim=-1), self)
+        z = torch.cat([observation, action], dim=-1)
+        return _PathEvaluation.apply(z, lambda rows: self, max(self.num_rows, 1))
 
     def _evaluate(self, z: Tensor, *, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """``delta`` ``(B, D)`` and, if asked, ``(d delta / d z)^T`` ``(B, E, D)``."""
