@@ -29,8 +29,10 @@ paths are drawn:
 * ``update_weights`` ``(D, P, S)`` and ``prior_weights`` ``(P, D, F)``: ``v`` and ``w``;
 * ``mean_weight_t`` ``(E, D)``: ``W^T`` of the linear prior mean, in raw input units.
 
-A step is a gather of each path-indexed tensor, two small GEMMs, a ``cos``, an ``exp2`` and two
-sums. With gradients, a ``sin`` and two contractions more give the Jacobian in ``z``.
+An evaluation gathers each path-indexed tensor for its rows (:class:`BoundPaths`; once per
+rollout when the rows keep their ids, :meth:`GPSamplePaths.bind`), then runs two small GEMMs, a
+``cos``, an ``exp2`` and two sums. With gradients, a ``sin`` and two contractions more give the
+Jacobian in ``z``.
 
 The prior has ``J = ceil(F_req / 2)`` frequencies per output and path for ``num_features =
 F_req``, each with a cosine and a sine feature (Rahimi and Recht's paired form, whose kernel
