@@ -21,7 +21,7 @@ of a default run's episode-13 policy with exploration noise (``panda_data``), an
 
 ``env`` is the rollout of commit 8fe72b8 and before (``PILCOLoss(rollout="env")``: TorchRL's
 ``env.rollout`` of the model env, :class:`~torchrl_safetraj.models.pathwise.GPSamplePaths`
-evaluated per step with its path gathers); ``fused`` is today's default
+evaluated per step, gathering each row's path tensors at every step); ``fused`` is today's default
 (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`, bound paths). Both run on the
 same paths and start states in this process. Times are the best of 5 means over a few steps
 after a warm-up (``pathwise._timed``).
