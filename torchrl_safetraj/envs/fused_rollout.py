@@ -197,7 +197,8 @@ class FusedRollout:
             reward = reward + scores["penalty"]
         done = torch.zeros(P, T, 1, dtype=torch.bool, device=base.device)
         following = TensorDict(
-            observation=torch.stack(next_states, dim=1),
+            # the decayed states (equal in value) carry the gradient the next steps saw
+            observation=torch.stack(next_states, dim=1) if self._decays else raw,
             path_id=reset.get("path_id").unsqueeze(1).expand(P, T),
             reward=reward,
             **scores,
