@@ -140,7 +140,7 @@ def test_bad_bindings_and_rows_name_the_problem(exact_gp):
     obs, act = torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64)
     with pytest.raises(ValueError, match="bound to 2 rows"):
         bound(obs[:1], act[:1])
-    with pytest.raises(ValueError, match=r"action \(2, 1\)"):
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 1\)"):
         bound(obs, torch.zeros(2, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="must be torch.float64 like the paths"):
         bound(obs.float(), act.float())

@@ -322,6 +322,7 @@ class BoundPaths:
             return tensor if identity else tensor.index_select(dim, path_id)
 
         self.paths = paths
+        self.path_id = path_id
         self.num_rows = rows
         D, F = paths.obs_dim, paths.num_features
         dim = paths.support_t.shape[1]
@@ -340,21 +341,7 @@ class BoundPaths:
                 f"BoundPaths: bound to {self.num_rows} rows, got observation of shape "
                 f"{tuple(observation.shape)}; bind the paths to these rows' path ids."
             )
-        paths = self.paths
-        if observation.shape[-1] != paths.obs_dim or action.shape != (
-            self.num_rows,
-            paths.action_dim,
-        ):
-            raise ValueError(
-                f"BoundPaths: observation must have shape ({self.num_rows}, {paths.obs_dim}) "
-                f"and action ({self.num_rows}, {paths.action_dim}), got "
-                f"{tuple(observation.shape)} and {tuple(action.shape)}."
-            )
-        if observation.dtype != paths.dtype or action.dtype != paths.dtype:
-            raise ValueError(
-                f"BoundPaths: observation and action must be {paths.dtype} like the paths, got "
-                f"{observation.dtype} and {action.dtype}."
-            )
+        self.paths._check_inputs(observation, action, self.path_id)
         z = torch.cat([observation, action], dim=-1)
         return _PathEvaluation.apply(z, lambda rows: self, max(self.num_rows, 1))
 
