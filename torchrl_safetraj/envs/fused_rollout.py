@@ -175,30 +175,30 @@ class FusedRollout:
         reset = self.env.reset(tensordict)
         obs, path_id = reset.get("observation"), reset.get("path_id")
         step = base.dynamics(path_id)
-        states, actions, raw_next, next_states = [], [], [], []
+        actions, raw_next, next_states = [], [], []
         for _ in range(horizon):
             action = self._act(obs, path_id)
             following = step(obs, action)
-            states.append(obs)
+            obs = self._decay(following)
             actions.append(action)
             raw_next.append(following)
-            obs = self._decay(following)
             next_states.append(obs)
-        return self._assemble(reset, states, actions, raw_next, next_states)
+        return self._assemble(reset, actions, raw_next, next_states)
 
-    def _assemble(self, reset, states, actions, raw_next, next_states) -> TensorDictBase:
+    def _assemble(self, reset, actions, raw_next, next_states) -> TensorDictBase:
         """The ``(P, T)`` rollout TensorDict: scores and flags of all states at once."""
         base = self.base_env
-        P, T = base.num_paths, len(states)
+        P, T = base.num_paths, len(actions)
         raw = torch.stack(raw_next, dim=1)  # (P, T, D): what the env scores and flags
+        # the decayed states (equal in value) carry the gradient the next steps saw
+        next_obs = torch.stack(next_states, dim=1) if self._decays else raw
         scores = base._scores(raw)
         reward = scores["task_reward"]
         if base.include_penalty:
             reward = reward + scores["penalty"]
         done = torch.zeros(P, T, 1, dtype=torch.bool, device=base.device)
         following = TensorDict(
-            # the decayed states (equal in value) carry the gradient the next steps saw
-            observation=torch.stack(next_states, dim=1) if self._decays else raw,
+            observation=next_obs,
             path_id=reset.get("path_id").unsqueeze(1).expand(P, T),
             reward=reward,
             **scores,
@@ -208,7 +208,7 @@ class FusedRollout:
             device=base.device,
         )
         current = TensorDict(
-            observation=torch.stack(states, dim=1),
+            observation=_shift(reset.get("observation"), next_obs),  # x_t = x'_{t-1}
             action=torch.stack(actions, dim=1),
             path_id=following.get("path_id"),
             **{key: _shift(reset.get(key), scores[key]) for key in scores},
