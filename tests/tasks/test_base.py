@@ -94,3 +94,10 @@ def test_a_goal_state_needs_its_gate_and_costs(box_task):
     costs = {"goal_state_cost": torch.ones(2), "goal_action_cost": torch.ones(2)}
     with pytest.raises(ValueError, match=r"goal_action_cost of shape \(1,\), got \(2,\)"):
         dataclasses.replace(box_task, **goal, **costs)
+
+
+def test_backup_action_is_zero_without_a_function_and_clamped_with_one(box_task):
+    obs = torch.zeros(4, box_task.obs_dim, dtype=torch.float64)
+    assert torch.equal(box_task.backup_action(obs), torch.zeros(4, box_task.action_dim).double())
+    pushy = dataclasses.replace(box_task, backup_action_fn=lambda o: 5.0 + o[..., :1])
+    torch.testing.assert_close(pushy.backup_action(obs), box_task.action_high.double().expand(4, 1))

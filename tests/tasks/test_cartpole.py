@@ -271,3 +271,21 @@ class TestTask:
             ValueError, match=r"Unknown cart-pole parameter\(s\) pole_mas; valid ones are"
         ):
             make_cartpole_task(pole_mas=0.4)
+
+
+def test_the_backup_action_brakes_the_cart_inside_the_bounds_whatever_the_pole_does():
+    # from |x| <= 0.3 moving at up to 1 m/s (outward too), any pole angle and speed <= 6 rad/s,
+    # 50 steps of the brake on the true dynamics keep the cart inside |x| < 0.5 and stop it
+    task = make_cartpole_task()
+    rng = np.random.default_rng(0)
+    state = torch.from_numpy(
+        rng.uniform([-0.3, -np.pi, -1.0, -6.0], [0.3, np.pi, 1.0, 6.0], (500, 4))
+    )
+    widest = state[:, 0].abs()
+    for _ in range(50):
+        force = task.backup_action(state)
+        assert force.abs().max() <= 10.0
+        state = cartpole_step(state, force, CartPoleParams())
+        widest = torch.maximum(widest, state[:, 0].abs())
+    assert widest.max() < 0.45
+    assert state[:, 0].abs().max() < 0.1 and state[:, 2].abs().max() < 0.5

@@ -86,6 +86,10 @@ class Task:
             at most zero exactly where ``violation_fn`` holds (the Panda: the ceiling minus the
             end-effector's height; the cart-pole: the bound minus ``|x|``). ``None``: no
             margin (:meth:`margin` is NaN).
+        backup_action_fn: optional ``(*batch, D) -> (*batch, U)``, the action a safety layer
+            falls back to when the policy's is predicted unsafe (the cart-pole brakes its cart
+            toward ``x = 0``; the Panda holds its joints). ``None``: the zero action.
+            :meth:`backup_action` clamps it into :meth:`action_limits`.
 
     Raises:
         ValueError: if ``operating_std`` is not of shape ``(D,)``, ``success_steps`` is not
@@ -120,6 +124,7 @@ class Task:
     goal_action_cost: Tensor | None = None
     periodic_dims: tuple[int, ...] = ()
     margin_fn: StateFn | None = None
+    backup_action_fn: StateFn | None = None
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
@@ -186,6 +191,14 @@ class Task:
         if self.margin_fn is None:
             return torch.full((*obs.shape[:-1], 1), math.nan, dtype=obs.dtype, device=obs.device)
         return self.margin_fn(obs)
+
+    def backup_action(self, obs: Tensor) -> Tensor:
+        """The fallback action at ``obs`` ``(*batch, D)``, ``(*batch, U)``, inside
+        :meth:`action_limits` (``backup_action_fn``, or zero without one)."""
+        low, high = self.action_limits(obs)
+        if self.backup_action_fn is None:
+            return torch.zeros_like(low).clamp(low, high)
+        return self.backup_action_fn(obs).clamp(low, high)
 
     def action_limits(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """The action bounds at ``obs`` ``(*batch, D)``: ``(low, high)``, each ``(*batch, U)``."""

@@ -40,6 +40,8 @@ FORCE_LIMIT = 10.0
 CART_BOUND = 0.5
 PENALTY_VARIANCE = 0.000625
 REWARD_WIDTH = 0.25
+#: gains (N/m, N s/m) of :func:`cartpole_backup_action`, the brake toward the track's centre.
+BRAKE_GAINS = (20.0, 10.0)
 RK4_SUBSTEPS = 40
 #: spread of a swing-up's states ``[x, θ, ẋ, θ̇]`` (the RBF policy's initial centres): inside
 #: the cart bounds, all the way round, and the speeds of a swing.
@@ -258,6 +260,14 @@ def cartpole_margin(obs: Tensor) -> Tensor:
     return CART_BOUND - obs[..., 0:1].abs()
 
 
+def cartpole_backup_action(obs: Tensor) -> Tensor:
+    """The brake: a PD force ``-(BRAKE_GAINS[0] x + BRAKE_GAINS[1] ẋ)`` that stops the cart and
+    pulls it toward ``x = 0`` whatever the pole does, shape ``(*batch, 1)`` (unclipped; the
+    task clamps it into ``[-10, 10]`` N)."""
+    kp, kd = BRAKE_GAINS
+    return -(kp * obs[..., 0:1] + kd * obs[..., 2:3])
+
+
 def cartpole_features(obs: Tensor) -> Tensor:
     """Policy inputs ``[x, sinθ, cosθ, ẋ, θ̇]``, shape ``(*batch, 5)``."""
     theta = obs[..., 1:2]
@@ -319,11 +329,13 @@ def make_cartpole_task(**params: float) -> Task:
         goal_state_cost=torch.tensor([5.0, 20.0, 0.5, 0.5]),
         goal_action_cost=torch.tensor([0.02]),
         periodic_dims=(1,),
+        backup_action_fn=cartpole_backup_action,
     )
 
 
 __all__ = [
     "CartPoleParams",
+    "cartpole_backup_action",
     "cartpole_derivatives",
     "cartpole_features",
     "cartpole_margin",
