@@ -1,5 +1,7 @@
 """Safety of a learned policy beyond the optimiser: a confidence bound on its violation
-probability from imagined rollouts (:class:`SafetyCertificate`)."""
+probability from imagined rollouts (:class:`SafetyCertificate`), and a runtime shield that
+looks ahead on the model at every real step and falls back to the task's backup action
+(:class:`SafetyShield`)."""
 
 from torchrl_safetraj.safety.certificate import (
     MARGIN_QUANTILES,
@@ -7,5 +9,12 @@ from torchrl_safetraj.safety.certificate import (
     SafetyCertificate,
     clopper_pearson_upper,
 )
+from torchrl_safetraj.safety.shield import SafetyShield
 
-__all__ = ["MARGIN_QUANTILES", "Certificate", "SafetyCertificate", "clopper_pearson_upper"]
+__all__ = [
+    "MARGIN_QUANTILES",
+    "Certificate",
+    "SafetyCertificate",
+    "SafetyShield",
+    "clopper_pearson_upper",
+]

@@ -34,6 +34,7 @@ from torchrl.envs import TransformedEnv
 from torchrl_safetraj.envs.fused_rollout import FusedRollout
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.world_model import PathwiseWorldModel
+from torchrl_safetraj.safety._checks import check_count
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
@@ -62,8 +63,7 @@ def clopper_pearson_upper(violations: int, rollouts: int, confidence: float) -> 
         >>> round(clopper_pearson_upper(10, 1000, 0.95), 4)
         0.0169
     """
-    if isinstance(rollouts, bool) or not isinstance(rollouts, int) or rollouts < 1:
-        raise ValueError(f"clopper_pearson_upper: rollouts must be an int >= 1, got {rollouts!r}.")
+    check_count("clopper_pearson_upper", "rollouts", rollouts)
     if isinstance(violations, bool) or not isinstance(violations, int):
         raise ValueError(f"clopper_pearson_upper: violations must be an int, got {violations!r}.")
     if not 0 <= violations <= rollouts:
@@ -178,12 +178,9 @@ class SafetyCertificate:
         dtype: torch.dtype | None = None,
         sample_kwargs: dict | None = None,
     ) -> None:
-        for name, value in (("rollouts", rollouts), ("chunk", chunk)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"SafetyCertificate: {name} must be an int >= 1, got {value!r}.")
         horizon = task.horizon if horizon is None else horizon
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"SafetyCertificate: horizon must be an int >= 1, got {horizon!r}.")
+        for name, value in (("rollouts", rollouts), ("chunk", chunk), ("horizon", horizon)):
+            check_count("SafetyCertificate", name, value)
         if not 0.0 < confidence < 1.0:
             raise ValueError(
                 f"SafetyCertificate: confidence must lie in (0, 1), got {confidence!r}."
