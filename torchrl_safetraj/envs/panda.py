@@ -19,13 +19,27 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import pybullet
-import pybullet_data
 import torch
 from gymnasium import spaces
-from pybullet_utils.bullet_client import BulletClient
 
-from torchrl_safetraj.tasks.panda import EE_LINK, NUM_JOINTS, URDF_PATH, PandaTask, make_panda_task
+from torchrl_safetraj._extras import PANDA_NEEDS, MissingExtraError, missing_extra
+
+try:  # the [panda] extra; this module is imported only when the Panda is used
+    import pybullet
+    import pybullet_data
+    from pybullet_utils.bullet_client import BulletClient
+
+    from torchrl_safetraj.tasks.panda import (
+        EE_LINK,
+        NUM_JOINTS,
+        URDF_PATH,
+        PandaTask,
+        make_panda_task,
+    )
+except MissingExtraError:
+    raise
+except ModuleNotFoundError as error:
+    raise missing_extra("panda", PANDA_NEEDS, error) from error
 
 TABLE_HEIGHT = 0.625  # top of table/table.urdf's collision box, in the world frame (m)
 BASE_POSITION = (0.0, 0.0, TABLE_HEIGHT)  # robot base frame: on the table top, world-aligned
