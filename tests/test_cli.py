@@ -190,7 +190,10 @@ def assert_one_line_error(capsys, argv, message: str) -> str:
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--task", "hopper"], "unknown task 'hopper'; choose one of: cartpole, panda"),
+        (
+            ["--task", "hopper"],
+            "Unknown task 'hopper'; valid tasks are: cartpole, panda, or 'package.module:factory'",
+        ),
         (["--safety", "shield"], "unknown safety 'shield'; choose one of: rejection"),
         (["--episodes", "-3"], "episodes must be an integer >= 1, got -3"),
         (["--episodes", "three"], "argument --episodes: invalid int value: 'three'"),
@@ -225,7 +228,9 @@ def test_existing_run_is_not_overwritten(capsys, tiny_run):
 
 def test_evaluate_refuses_a_ceiling_for_a_task_without_one(capsys, tiny_run):
     line = assert_one_line_error(
-        capsys, ["evaluate", str(tiny_run.path), "--ceiling", "0.5"], "panda task only"
+        capsys,
+        ["evaluate", str(tiny_run.path), "--ceiling", "0.5"],
+        "an option of a task with a ceiling",
     )
     assert "ceiling=0.5 with task 'cartpole'" in line
 

@@ -21,14 +21,15 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from torchrl_safetraj.tasks import TASKS, Recipe, get_task
 from torchrl_safetraj.trainers import setup, sweep
 from torchrl_safetraj.trainers.config import (
+    CENTER_SPREADS,
     DTYPES,
     GP_MEANS,
     LOGGERS,
+    RECIPE_FIELDS,
     SAFETY_MODES,
-    TASK_DEFAULTS,
-    TASK_POLICY_FIELDS,
     WANDB_MODES,
     WORLD_MODELS,
     TrainConfig,
@@ -45,6 +46,7 @@ _CHOICES = {
     "dtype": DTYPES,
     "world_model": WORLD_MODELS,
     "gp_mean": GP_MEANS,
+    "center_spread": CENTER_SPREADS,
 }
 
 
@@ -73,14 +75,25 @@ def _optional(convert):
     return parse
 
 
+def _recipe_default(name: str, recipes: dict[str, Recipe]) -> str:
+    """``"cartpole 256, panda 20"``: each built-in task's default-recipe value of ``name``."""
+    values = {task: recipe[name] for task, recipe in recipes.items()}
+    if len(set(map(repr, values.values()))) == 1:
+        return repr(next(iter(values.values())))
+    return ", ".join(f"{task} {value!r}" for task, value in values.items())
+
+
 def _add_config_options(parser: argparse.ArgumentParser) -> None:
     docs = field_docs()
     defaults = TrainConfig()
+    recipes = {name: get_task(name).recipe() for name in TASKS}
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
         shown = repr(default)
-        if field.name in (*TASK_DEFAULTS["cartpole"], *TASK_POLICY_FIELDS, "horizon"):
+        if field.name in RECIPE_FIELDS:
+            shown = f"the recipe's: {_recipe_default(field.name, recipes)}"
+        elif field.name == "horizon":
             shown = "the task's"
         elif default is None:
             shown = "none"
@@ -544,6 +557,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    if os.getcwd() not in sys.path:  # --task module:factory finds a module here, as python -m
+        sys.path.insert(0, os.getcwd())
     parser = make_parser()
     try:  # validation only: errors past this point are bugs and keep their traceback
         args = parser.parse_args(argv)

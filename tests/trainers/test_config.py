@@ -1,42 +1,77 @@
-"""TrainConfig: task defaults, validation messages, (de)serialisation, field docs."""
+"""TrainConfig: recipe defaults, validation messages, (de)serialisation, field docs."""
 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
 
 from torchrl_safetraj.modules import RBFPolicy
-from torchrl_safetraj.tasks import get_task
-from torchrl_safetraj.trainers.config import (
-    TASK_DEFAULTS,
-    TASK_POLICY_FIELDS,
-    TrainConfig,
-    field_docs,
-)
+from torchrl_safetraj.tasks import BASE, Recipe, get_task
+from torchrl_safetraj.trainers.config import RECIPE_FIELDS, TrainConfig, field_docs
 
 
 @pytest.mark.parametrize("task", ["cartpole", "panda"])
-def test_resolve_fills_task_defaults_and_horizon(task):
-    cfg = TrainConfig(task=task).resolve()
-    for name, value in TASK_DEFAULTS[task].items():
-        assert getattr(cfg, name) == value
+@pytest.mark.parametrize("recipe", ["default", "paper"])
+def test_resolve_fills_the_recipe_and_the_horizon(task, recipe):
+    cfg = TrainConfig(task=task, recipe=recipe).resolve()
+    assert set(get_task(task).recipe(recipe)) == set(RECIPE_FIELDS) == set(BASE)
+    for name, value in get_task(task).recipe(recipe).items():
+        assert getattr(cfg, name) == value, name
     assert cfg.horizon == get_task(task).horizon == 50
-    for name, attribute in TASK_POLICY_FIELDS.items():
-        assert getattr(cfg, name) == getattr(get_task(task), attribute)
 
 
 @pytest.mark.parametrize("task", ["cartpole", "panda"])
-def test_a_policy_built_from_the_library_starts_as_the_commands_does(task):
-    """RBFPolicy.for_task's defaults are the resolved config's, weights and all."""
-    cfg = TrainConfig(task=task).resolve()
-    policy = RBFPolicy.for_task(get_task(task))
+@pytest.mark.parametrize("recipe", ["default", "paper"])
+def test_a_policy_built_from_the_library_starts_as_the_commands_does(task, recipe):
+    """RBFPolicy.for_task's recipe is the resolved config's, weights and all."""
+    cfg = TrainConfig(task=task, recipe=recipe).resolve()
+    policy = RBFPolicy.for_task(get_task(task), recipe=recipe)
     assert policy.num_centers == cfg.num_centers
     torch.testing.assert_close(
         policy.lengthscale, torch.full_like(policy.lengthscale, cfg.policy_lengthscale)
     )
     assert (policy.weights.std().item() == 0.0) == (cfg.init_weight_std == 0.0)
+    assert (policy.feedback is not None) == cfg.goal_feedback
+    assert policy.fan_in_scale.item() == pytest.approx(
+        cfg.num_centers**-0.5 if cfg.fan_in_scaling else 1.0
+    )
+
+
+def test_the_paper_recipe_draws_the_centres_from_p_x0_and_the_default_wider():
+    task = get_task("cartpole")
+    torch.manual_seed(0)
+    paper = RBFPolicy.for_task(task, recipe="paper").centers[..., 0]  # the cart position x
+    default = RBFPolicy.for_task(task).centers[..., 0]
+    assert paper.std().item() == pytest.approx(0.1, rel=0.35)  # init_std 0.1 over 30 draws
+    assert default.std().item() == pytest.approx(0.2, rel=0.25)  # operating_std 0.2 of 100
+
+
+def test_a_task_without_the_recipe_or_with_an_incomplete_one_is_refused(box_task):
+    gym_box = dataclasses.replace(box_task, env_id="SafeCartPole-v0")
+    with pytest.raises(
+        ValueError, match=r"task 'box' has no recipe 'default' \(its recipes: none\)"
+    ):
+        _resolve_box(gym_box)
+    partial = dataclasses.replace(gym_box, recipes={"default": Recipe("default", {"lr": 0.1})})
+    with pytest.raises(ValueError, match=r"recipe 'default' of task .* leaves episodes, "):
+        _resolve_box(partial)
+    bad = dataclasses.replace(
+        gym_box, recipes={"default": BASE.derive("default", description="", learning=1)}
+    )
+    with pytest.raises(ValueError, match=r"sets learning, which a recipe cannot set"):
+        _resolve_box(bad)
+    with pytest.raises(ValueError, match=r"task 'cartpole' has no recipe 'fast' \(its recipes: "):
+        TrainConfig(recipe="fast").resolve()
+
+
+def _resolve_box(task):
+    from unittest import mock  # TEST MOCK: the box task stands in for a registered one
+
+    with mock.patch("torchrl_safetraj.trainers.config.get_task", return_value=task):
+        return TrainConfig(task="box").resolve()
 
 
 def test_explicit_values_beat_task_defaults():
@@ -92,7 +127,11 @@ def test_names_and_paths():
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"task": "hopper"}, r"unknown task 'hopper'; choose one of: cartpole, panda"),
+        ({"task": "hopper"}, r"Unknown task 'hopper'; valid tasks are: cartpole, panda, or "),
+        ({"task": "no_such_module:make"}, r"cannot import the module 'no_such_module' of task"),
+        ({"center_spread": "wide"}, r"unknown center_spread 'wide'; choose one of: operating"),
+        ({"fallback": 1}, r"fallback must be true or false, got 1"),
+        ({"gp_min_lengthscale": -1.0}, r"gp_min_lengthscale must be a number >= 0 \(0: no floor"),
         ({"safety": "shield"}, r"unknown safety 'shield'; choose one of: rejection, penalty"),
         ({"episodes": -1}, r"episodes must be an integer >= 1, got -1"),
         ({"episodes": 2.5}, r"episodes must be an integer >= 1, got 2.5"),
@@ -103,7 +142,7 @@ def test_names_and_paths():
         ({"gradient_decay": 0.0}, r"gradient_decay must be a number in \(0, 1\], got 0.0"),
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
         ({"explosion_factor": 0.5}, r"explosion_factor must be 0 \(no guard\) or a number > 1"),
-        ({"ceiling": 0.6}, r"ceiling is an option of the panda task only .* task 'cartpole'"),
+        ({"ceiling": 0.6}, r"ceiling is an option of a task with a ceiling .* task 'cartpole'"),
         ({"task": "panda", "ceiling": -0.1}, r"ceiling must be a positive number of metres"),
         ({"policy_lengthscale": 0.0}, r"policy_lengthscale must be a positive number, got 0.0"),
         ({"dtype": "float16"}, r"unknown dtype 'float16'; choose one of: float32, float64"),
@@ -151,3 +190,33 @@ def test_a_ceiling_reaches_the_task_the_run_trains_on():
     ready = task.init_mean.double()  # the end-effector at 0.485 m: 0.115 m below the ceiling
     assert task.margin(ready).item() == pytest.approx(0.6 - 0.4853, abs=1e-4)
     assert TrainConfig(task="panda").resolve().make_task().ceiling == 0.85
+
+
+def test_every_resolved_value_of_each_recipe_is_the_documented_one():
+    """docs/recipes.md's table, cell by cell, against the resolved configs."""
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "recipes.md").read_text()
+    lines = [line for line in doc.splitlines() if line.startswith("| `")]
+    columns = [
+        ("cartpole", "default"),
+        ("cartpole", "paper"),
+        ("panda", "default"),
+        ("panda", "paper"),
+    ]
+    configs = [TrainConfig(task=t, recipe=r).resolve() for t, r in columns]
+    rows = {}
+    for line in lines:
+        name, *cells = (cell.strip() for cell in line.strip("|").split("|"))
+        rows[name.strip("`")] = cells
+    assert set(rows) == set(RECIPE_FIELDS)
+
+    def shown(value):
+        return (
+            "none"
+            if value is None
+            else str(value).lower()
+            if isinstance(value, bool)
+            else str(value)
+        )
+
+    for name, cells in rows.items():
+        assert cells == [shown(getattr(cfg, name)) for cfg in configs], name

@@ -32,6 +32,8 @@ std ``s`` give a sum of std about ``s`` near the centres; with plain weights, 50
 an Adam step moves every weight by about the learning rate, and with plain weights that moves
 the sum by up to ``N_c`` times the learning rate, because all the centres near ``x_0`` respond
 together. With the scaling it moves by at most ``sqrt(N_c)`` times the learning rate.
+``fan_in_scaling=False`` takes the sum over the plain weights, Eq. 9 as written (the paper
+recipe's).
 """
 
 from __future__ import annotations
@@ -84,6 +86,8 @@ class RBFPolicy(nn.Module):
         feedback: optional module ``(*batch, D) -> (*batch, U)`` whose output (in action
             units) is added to the network's sum before the squashing, e.g. a
             :class:`~torchrl_safetraj.modules.feedback.GoalFeedback`.
+        fan_in_scaling: divide the sum by ``sqrt(N_c)`` (default, see above); ``False``: the
+            plain sum of Eq. 9.
 
     Centres start at standard-normal draws in feature space; use :meth:`for_task` to spread
     them over a task's operating region.
@@ -112,6 +116,7 @@ class RBFPolicy(nn.Module):
         init_lengthscale: float = _INIT_LENGTHSCALE,
         action_limits: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None,
         feedback: nn.Module | None = None,
+        fan_in_scaling: bool = True,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -153,7 +158,9 @@ class RBFPolicy(nn.Module):
         self.weights = nn.Parameter(init_weight_std * torch.randn(action_dim, num_centers))
         # a buffer, so a checkpoint of the unscaled policy fails to load instead of acting
         # sqrt(N_c) times weaker
-        self.register_buffer("fan_in_scale", torch.tensor(num_centers**-0.5))
+        self.register_buffer(
+            "fan_in_scale", torch.tensor(num_centers**-0.5 if fan_in_scaling else 1.0)
+        )
         self.feedback = feedback
 
     @classmethod
@@ -161,40 +168,48 @@ class RBFPolicy(nn.Module):
         cls,
         task: Task,
         *,
+        recipe: str = "default",
         num_centers: int | None = None,
         init_weight_std: float | None = None,
         init_lengthscale: float | None = None,
         goal_feedback: bool | None = None,
+        center_spread: str | None = None,
+        fan_in_scaling: bool | None = None,
     ) -> RBFPolicy:
-        """Builds the policy for ``task``: its features, action bounds and operating region.
+        """Builds the policy for ``task``: its features, action bounds and operating region,
+        with the settings of the task's recipe ``recipe`` unless given.
 
         The centres of every action network are independent draws from
-        ``N(task.init_mean, task.operating_std^2)`` in state space, mapped through
-        ``task.features``. With ``operating_std = init_std`` (a task's default) that is
-        PILCO's ``p(x_0)``. For the cart-pole that packs every centre within about 0.1 of
-        the hanging state, where a length-scale of 1 leaves the network nearly constant over
-        a whole swing: on the true dynamics, 1600 Adam steps under rejection from there ended
-        with every evaluation start out of bounds, while centres spread over a swing-up's
-        states reached a task return of 19 with none (docs/notes/2026-12-cartpole-study.md).
+        ``N(task.init_mean, std^2)`` in state space, mapped through ``task.features``, with
+        ``std = task.operating_std`` (``center_spread="operating"``) or ``task.init_std``
+        (``"initial"``: PILCO's ``p(x_0)``). For the cart-pole ``p(x_0)`` packs every centre
+        within about 0.1 of the hanging state, where a length-scale of 1 leaves the network
+        nearly constant over a whole swing; its operating region spreads them over a
+        swing-up's states (docs/notes/2026-12-cartpole-study.md).
 
         Args:
             task: the task (its ``features``, ``action_low`` / ``action_high``, its
-                ``action_limits`` if it has an ``action_limits_fn``, ``init_mean`` and
-                ``operating_std`` are used, and its ``policy_*`` defaults).
+                ``action_limits`` if it has an ``action_limits_fn``, ``init_mean``,
+                ``operating_std`` / ``init_std`` and its recipe are used).
 
         Keyword Args:
-            num_centers: number of RBF centres per action dimension (default: the task's
-                ``policy_centers``).
-            init_weight_std: standard deviation of the initial weights, see the class
-                (default: the task's ``policy_init_weight_std``).
-            init_lengthscale: initial length-scale of every feature (default: the task's
-                ``policy_lengthscale``).
+            recipe: the name of the task's recipe (:meth:`Task.recipe
+                <torchrl_safetraj.tasks.base.Task.recipe>`) whose ``num_centers``,
+                ``init_weight_std``, ``policy_lengthscale``, ``goal_feedback``,
+                ``center_spread`` and ``fan_in_scaling`` fill the arguments left ``None``.
+            num_centers: number of RBF centres per action dimension.
+            init_weight_std: standard deviation of the initial weights, see the class.
+            init_lengthscale: initial length-scale of every feature.
             goal_feedback: add :meth:`GoalFeedback.for_task` (gain zero until set, e.g. by
-                the LQR of a model: :class:`~torchrl_safetraj.trainers.hooks.GoalFeedbackLQR`);
-                default: whether the task has a ``goal_state``.
+                the LQR of a model: :class:`~torchrl_safetraj.trainers.hooks.GoalFeedbackLQR`).
+            center_spread: ``"operating"`` or ``"initial"``, see above.
+            fan_in_scaling: see the class.
 
-        The defaults are those of ``safetraj train``, so a script built from the library
-        starts from the same policy as the command.
+        The recipe is the one ``safetraj train --recipe`` reads, so a script built from the
+        library starts from the same policy as the command.
+
+        Raises:
+            ValueError: if the task has no such recipe, or ``center_spread`` is unknown.
 
         Examples:
             >>> from torchrl_safetraj.tasks import get_task
@@ -203,19 +218,27 @@ class RBFPolicy(nn.Module):
             torch.Size([1, 100, 5])
             >>> policy(torch.randn(3, 4)).abs().max().item()  # the cart-pole's still start
             0.0
+            >>> RBFPolicy.for_task(get_task("cartpole"), recipe="paper").centers.shape
+            torch.Size([1, 30, 5])
             >>> panda = get_task("panda")  # zero residuals at the ready pose: the arm holds still
             >>> RBFPolicy.for_task(panda)(panda.init_mean.expand(3, -1)).abs().max().item()
             0.0
             >>> RBFPolicy.for_task(panda, init_weight_std=0.3).weights.std() > 0
             tensor(True)
         """
-        num_centers = task.policy_centers if num_centers is None else num_centers
-        if init_weight_std is None:
-            init_weight_std = task.policy_init_weight_std
-        if init_lengthscale is None:
-            init_lengthscale = task.policy_lengthscale
-        if goal_feedback is None:
-            goal_feedback = task.goal_state is not None
+        settings = task.recipe(recipe)
+
+        def pick(value, key):
+            return settings[key] if value is None else value
+
+        num_centers = pick(num_centers, "num_centers")
+        center_spread = pick(center_spread, "center_spread")
+        spreads = {"operating": task.operating_std, "initial": task.init_std}
+        if center_spread not in spreads:
+            raise ValueError(
+                f"RBFPolicy.for_task: center_spread must be one of {', '.join(spreads)}, got "
+                f"{center_spread!r}."
+            )
         policy = cls(
             task.obs_dim,
             task.action_dim,
@@ -223,14 +246,15 @@ class RBFPolicy(nn.Module):
             low=task.action_low,
             high=task.action_high,
             features=task.features,
-            init_weight_std=init_weight_std,
-            init_lengthscale=init_lengthscale,
+            init_weight_std=pick(init_weight_std, "init_weight_std"),
+            init_lengthscale=pick(init_lengthscale, "policy_lengthscale"),
             action_limits=None if task.action_limits_fn is None else task.action_limits,
-            feedback=GoalFeedback.for_task(task) if goal_feedback else None,
+            feedback=GoalFeedback.for_task(task) if pick(goal_feedback, "goal_feedback") else None,
+            fan_in_scaling=pick(fan_in_scaling, "fan_in_scaling"),
         )
         noise = torch.randn(task.action_dim, num_centers, task.obs_dim)
         with torch.no_grad():
-            policy.centers.copy_(task.features(task.init_mean + task.operating_std * noise))
+            policy.centers.copy_(task.features(task.init_mean + spreads[center_spread] * noise))
         return policy
 
     @property

@@ -24,12 +24,14 @@ and the penalty are differentiable, the violation is ``torch.bool``. The real en
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 from torch.distributions import Distribution, Independent, Normal
+
+from torchrl_safetraj.tasks.recipe import Recipe
 
 StateFn = Callable[[Tensor], Tensor]
 
@@ -63,11 +65,6 @@ class Task:
             ``(D,)``: the RBF policy's centres start as ``N(init_mean, operating_std^2)`` draws
             (:meth:`~torchrl_safetraj.modules.RBFPolicy.for_task`). ``None`` uses ``init_std``
             (PILCO's choice, centres from ``p(x_0)``).
-        policy_centers: the RBF policy's default number of centres per action dimension.
-        policy_lengthscale: its default initial length-scale of every feature.
-        policy_init_weight_std: its default std of the initial weights (``0``: zero action).
-            These three are what :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` and
-            ``safetraj train`` use unless told otherwise.
         action_limits_fn: optional ``(*batch, D) -> (low, high)``, each ``(*batch, U)``:
             state-dependent bounds inside ``[action_low, action_high]`` (the Panda's keep its
             position targets inside the joint limits); ``None`` means the static bounds. The
@@ -90,6 +87,14 @@ class Task:
             falls back to when the policy's is predicted unsafe (the cart-pole brakes its cart
             toward ``x = 0``; the Panda holds its joints). ``None``: the zero action.
             :meth:`backup_action` clamps it into :meth:`action_limits`.
+        env_id: the gymnasium id of the real environment, registered by the task's module.
+            ``safetraj train`` makes it as ``gymnasium.make(env_id, task=task)``: the env takes
+            the task it scores with as its ``task`` keyword, so the real and the imagined
+            side share one reward and constraint (docs/tasks.md#writing-a-task). ``None``: a
+            task for the components only, with no real environment.
+        recipes: the task's training defaults by name (:class:`~.recipe.Recipe`):
+            ``"default"`` is what ``safetraj train`` and
+            :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` use unless told otherwise.
 
     Raises:
         ValueError: if ``operating_std`` is not of shape ``(D,)``, ``success_steps`` is not
@@ -114,9 +119,6 @@ class Task:
     features_fn: StateFn | None = None
     feature_dim: int | None = None
     operating_std: Tensor | None = None
-    policy_centers: int = 50
-    policy_lengthscale: float = 1.0
-    policy_init_weight_std: float = 0.3
     action_limits_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
     goal_state: Tensor | None = None
     goal_gate_width: Tensor | None = None
@@ -125,6 +127,8 @@ class Task:
     periodic_dims: tuple[int, ...] = ()
     margin_fn: StateFn | None = None
     backup_action_fn: StateFn | None = None
+    env_id: str | None = None
+    recipes: Mapping[str, Recipe] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.feature_dim is None:
@@ -143,6 +147,29 @@ class Task:
             )
         if self.goal_state is not None:
             self._check_goal()
+        for key, recipe in self.recipes.items():
+            if not isinstance(recipe, Recipe) or recipe.name != key:
+                raise ValueError(
+                    f"Task {self.name!r}: recipes must map each recipe's name to the Recipe, "
+                    f"got {key!r}: {recipe!r}."
+                )
+        object.__setattr__(self, "recipes", dict(self.recipes))
+
+    def recipe(self, name: str = "default") -> Recipe:
+        """The task's recipe ``name``.
+
+        Raises:
+            ValueError: if the task has no such recipe (naming the ones it has, and how to
+                give a task its recipes).
+        """
+        if name not in self.recipes:
+            have = ", ".join(sorted(self.recipes)) or "none"
+            raise ValueError(
+                f"task {self.name!r} has no recipe {name!r} (its recipes: {have}); give the "
+                "Task recipes={'default': Recipe(...), ...} with the training defaults "
+                "(docs/tasks.md#writing-a-task)."
+            )
+        return self.recipes[name]
 
     def _check_goal(self) -> None:
         shapes = {

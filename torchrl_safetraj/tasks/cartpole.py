@@ -33,6 +33,7 @@ from torch import Tensor
 
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.tasks.recipe import BASE, PAPER, Recipe
 
 DT = 0.08
 HORIZON = 50
@@ -274,6 +275,54 @@ def cartpole_features(obs: Tensor) -> Tensor:
     return torch.cat((obs[..., 0:1], torch.sin(theta), torch.cos(theta), obs[..., 2:4]), dim=-1)
 
 
+#: ``"default"``: the search that finds the swing-up and the hold within 8 episodes
+#: (docs/train.md); ``"paper"``: :data:`~torchrl_safetraj.tasks.recipe.PAPER` over 8 episodes.
+RECIPES: dict[str, Recipe] = {
+    "default": BASE.derive(
+        "default",
+        description="the cart-pole as tuned here: swings up and holds within 8 episodes",
+        episodes=8,
+        num_paths=256,
+        fixed_samples=True,
+        policy_steps=400,
+        lr=0.03,
+        reward_width_start=1.0,
+        min_kept_fraction=0.4,
+        goal_feedback=True,
+        select_interval=20,
+        num_centers=100,
+        policy_lengthscale=0.5,
+        notes={
+            "num_paths": "256 paths and start states drawn once per update give the search "
+            "common random numbers (docs/notes/2026-12-20-more-paths-fixed-samples.md)",
+            "fixed_samples": "see num_paths",
+            "policy_steps": "400 steps from lr 0.03 find the swing-up within an update",
+            "lr": "see policy_steps",
+            "reward_width_start": "a reward 1 m wide at each update's start, narrowed to the "
+            "task's 0.25 m, gives a gradient from the hanging start "
+            "(docs/notes/2026-12-17-reward-width.md)",
+            "min_kept_fraction": "a step that keeps under 40 % of the trajectories is undone "
+            "(docs/notes/2026-12-22-kept-fraction-probe.md)",
+            "goal_feedback": "LQR feedback at the upright, its gain from the model, holds the "
+            "pole (docs/notes/2026-12-20-hold-feedback-and-gradient-decay.md)",
+            "select_interval": "each update ends with the best policy it visited, scored every "
+            "20 steps (docs/notes/2026-12-20-best-imagined-policy.md)",
+            "gp_restart": "a warm-started GP kept the cart's acceleration as noise and its "
+            "paths called violating policies safe (docs/notes/2026-12-22-gp-restart.md)",
+            "num_centers": "centres spread over a swing-up's states need a shorter "
+            "length-scale for the sharp control near upright "
+            "(docs/notes/2026-12-cartpole-study.md)",
+            "policy_lengthscale": "see num_centers",
+            "explosion_factor": "off: the penalty's gradient legitimately outgrows the reward's "
+            "240x when the cart nears a bound (docs/notes/2026-12-cartpole-study.md)",
+        },
+    ),
+    "paper": BASE.derive(
+        "paper", description="the algorithm as the paper publishes it", **PAPER, episodes=8
+    ),
+}
+
+
 def make_cartpole_task(**params: float) -> Task:
     """The constrained cart-pole swing-up as a :class:`Task`.
 
@@ -318,11 +367,6 @@ def make_cartpole_task(**params: float) -> Task:
         features_fn=cartpole_features,
         feature_dim=5,
         operating_std=torch.tensor(OPERATING_STD),
-        # spread centres need a shorter length-scale for the sharp control near upright, and
-        # a still start the model does not reject (docs/notes/2026-12-cartpole-study.md)
-        policy_centers=100,
-        policy_lengthscale=0.5,
-        policy_init_weight_std=0.0,
         # the hold: LQR feedback at the upright within about 0.4 rad and 3 rad/s of it
         goal_state=torch.tensor([0.0, math.pi, 0.0, 0.0]),
         goal_gate_width=torch.tensor([math.inf, 0.4, math.inf, 3.0]),
@@ -330,6 +374,8 @@ def make_cartpole_task(**params: float) -> Task:
         goal_action_cost=torch.tensor([0.02]),
         periodic_dims=(1,),
         backup_action_fn=cartpole_backup_action,
+        env_id="SafeCartPole-v0",
+        recipes=RECIPES,
     )
 
 

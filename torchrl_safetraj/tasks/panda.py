@@ -44,6 +44,7 @@ from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_core
 from torch import Tensor
 
 from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.tasks.recipe import BASE, PAPER, Recipe
 
 URDF_PATH = os.path.join(pybullet_data.getDataPath(), "franka_panda/panda.urdf")
 EE_LINK = "panda_grasptarget"
@@ -265,6 +266,45 @@ class PandaTask(Task):
         return end_effector_position(obs)
 
 
+#: ``"default"``: the reach from the first updates, refined over 25 episodes (docs/train.md);
+#: ``"paper"``: :data:`~torchrl_safetraj.tasks.recipe.PAPER` over the paper's 25 episodes.
+RECIPES: dict[str, Recipe] = {
+    "default": BASE.derive(
+        "default",
+        description="the Panda as tuned here: reaches from episode 1-2 and holds for 25",
+        episodes=25,
+        num_paths=20,
+        policy_steps=60,
+        path_pool=100,
+        gp_mean="linear",
+        gp_min_lengthscale=0.5,
+        explosion_factor=1000.0,
+        num_centers=30,
+        notes={
+            "policy_steps": "the reach is found in the first updates and then only refined: "
+            "60 steps keep a run of 25 episodes under 30 minutes",
+            "path_pool": "100 functions drawn once per update, 20 per step, halve a policy "
+            "step and the arm learns as fast (docs/notes/2026-12-18-path-pool.md)",
+            "gp_mean": "the arm's deltas are nearly linear: a linear prior mean and smooth "
+            "residual GPs turn 50-step path Jacobians of 1e53 into about 2 "
+            "(docs/panda_model.md)",
+            "gp_min_lengthscale": "see gp_mean",
+            "gp_restart": "a refit warm-started for 10 iterations drifted to worse "
+            "hyper-parameters, whose paths exploded: keep the better of both per output "
+            "(docs/panda_model.md)",
+            "explosion_factor": "an update whose gradients exploded walked a reaching policy "
+            "off its target: fall back to the last policy that succeeded (docs/panda_model.md)",
+            "init_weight_std": "zero residuals hold the arm far below the ceiling: a start safe "
+            "by construction (random weights of std 0.3 hit it on 4 of seeds 0-50, "
+            "docs/panda_model.md)",
+        },
+    ),
+    "paper": BASE.derive(
+        "paper", description="the algorithm as the paper publishes it", **PAPER, episodes=25
+    ),
+}
+
+
 def make_panda_task(
     *,
     target: Sequence[float] = TARGET,
@@ -333,13 +373,9 @@ def make_panda_task(
         success_steps=1,
         target=target_t,
         ceiling=float(ceiling),
-        policy_centers=30,
-        policy_lengthscale=1.0,
-        # zero residuals hold the arm where it is, far below the ceiling: a run starts from, and
-        # falls back to, a policy that is safe by construction (random weights of std 0.3
-        # drove the arm through the ceiling on 4 of seeds 0-50, docs/panda_model.md)
-        policy_init_weight_std=0.0,
         action_limits_fn=functools.partial(panda_action_limits, action_bound=float(action_bound)),
+        env_id="SafePandaReach-v0",
+        recipes=RECIPES,
     )
 
 

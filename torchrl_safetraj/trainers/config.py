@@ -1,9 +1,8 @@
 """The configuration of a ``safetraj train`` run: one dataclass, one line of doc per field.
 
-Fields left at ``None`` take the task's default from :data:`TASK_DEFAULTS` when the config is
-:meth:`~TrainConfig.resolve`-d. The defaults are the paper's settings (Sec. V: ``J = 1`` random
-episode, horizon ``T = 50``, ``P`` sampled paths, 10 re-sample attempts, RBF policy) plus the
-optimiser settings of the pathwise-PILCO cart-pole (Adam, lr 0.01 decayed, clip-norm 1.0).
+Fields left at ``None`` take the value of the task's recipe (:class:`~torchrl_safetraj.tasks.
+recipe.Recipe`, ``--recipe``, ``"default"`` unless told otherwise) when the config is
+:meth:`~TrainConfig.resolve`-d; the horizon is the task's. docs/recipes.md lists the values.
 """
 
 from __future__ import annotations
@@ -11,11 +10,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
-from torchrl_safetraj.tasks import TASKS, Task, get_task
+from torchrl_safetraj.tasks import BASE, Task, get_task
 
 SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -24,69 +24,12 @@ DTYPES = ("float32", "float64")
 WORLD_MODELS = ("gp", "ensemble")
 GP_MEANS = ("zero", "linear")
 
-#: Fields whose ``None`` takes the task's RBF-policy default (the task's attribute named here),
-#: the same that :meth:`~torchrl_safetraj.modules.RBFPolicy.for_task` uses.
-TASK_POLICY_FIELDS = {
-    "num_centers": "policy_centers",
-    "policy_lengthscale": "policy_lengthscale",
-    "init_weight_std": "policy_init_weight_std",
-}
-
-#: Per-task values of the other fields whose default is ``None``.
-TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "cartpole": {
-        "episodes": 8,
-        # the search that finds the swing-up and the hold within 8 episodes (docs/train.md):
-        # 256 paths and start states drawn once per update, 400 Adam steps from lr 0.03 on a
-        # reward that starts 1 m wide, steps that keep under 40 % of the trajectories undone,
-        # the model's LQR feedback at the upright, each update ending with the best policy it
-        # visited (scored every 20 steps), and GP refits that also start from scratch
-        "num_paths": 256,
-        "fixed_samples": True,
-        "policy_steps": 400,
-        "lr": 0.03,
-        "reward_width_start": 1.0,
-        "min_kept_fraction": 0.4,
-        "goal_feedback": True,
-        "select_interval": 20,
-        "path_pool": 0,
-        "gp_mean": "zero",
-        "gp_min_lengthscale": 0.1,
-        # a warm-started GP kept the cart's acceleration as noise and its paths called
-        # violating policies safe (docs/notes/2026-12-22-gp-restart.md)
-        "gp_restart": True,
-        # measured without the guard; the penalty's gradient legitimately outgrows the
-        # reward's by 240x when the cart nears a bound (docs/notes/2026-12-cartpole-study.md)
-        "explosion_factor": 0.0,
-    },
-    "panda": {
-        "episodes": 25,
-        "num_paths": 20,
-        # the reach is found in the first updates and then only refined: 60 steps keep a run
-        # of 25 episodes under 30 minutes (docs/train.md)
-        "policy_steps": 60,
-        # drawing 100 functions once per update, not 20 per step, halves a policy step
-        # (0.82 s to 0.42 s at N = 841) and the arm learns as fast (docs/train.md)
-        "path_pool": 100,
-        # the arm's deltas are nearly linear: a linear prior mean, and smooth residual GPs,
-        # turn 50-step path Jacobians of 1e53 into about 2 (docs/panda_model.md)
-        "gp_mean": "linear",
-        "gp_min_lengthscale": 0.5,
-        # a refit warm-started for 10 iterations drifted to hyper-parameters 0.1-0.9 nats per
-        # datum and output worse than a fit from scratch, whose paths then exploded: keep the
-        # better of both per output (docs/panda_model.md)
-        "gp_restart": True,
-        "fixed_samples": False,
-        "lr": 0.01,
-        "reward_width_start": None,
-        "min_kept_fraction": 0.0,
-        "goal_feedback": False,
-        "select_interval": 0,
-        # an update whose gradients exploded walked a reaching policy off its target
-        # (docs/panda_model.md): fall back to the last policy that succeeded instead
-        "explosion_factor": 1000.0,
-    },
-}
+#: Options a recipe sets (:data:`~torchrl_safetraj.tasks.recipe.BASE`): a run's ``None`` takes
+#: the value of its task's recipe.
+RECIPE_FIELDS: tuple[str, ...] = tuple(BASE)
+#: Recipe options whose ``None`` is a value of its own (off), not "unset".
+NONE_MEANS_OFF = ("reward_width_start", "reward_width_updates")
+CENTER_SPREADS = ("operating", "initial")
 
 
 @dataclass
@@ -104,45 +47,47 @@ class TrainConfig:
     """
 
     # -- what to run -------------------------------------------------------------------
-    task: str = "cartpole"  #: task name: "cartpole" or "panda".
+    task: str = "cartpole"  #: "cartpole", "panda", or "module:factory" of your own task.
+    recipe: str = "default"  #: the task's recipe of defaults: "default" or "paper" (built-ins).
     ceiling: float | None = None  #: panda only: ceiling height (m) above the robot base.
     safety: str = "rejection"  #: "rejection" (penalty + rejection), "penalty" or "none".
     seed: int = 0  #: seed of torch, numpy and the real env.
     episodes: int | None = None  #: E, real episodes run with the learned policy.
-    random_episodes: int = 1  #: J, random-policy episodes that pre-train the GP.
+    random_episodes: int | None = None  #: J, random-policy episodes that pre-train the GP.
     # -- the imagined side -------------------------------------------------------------
     world_model: str = "gp"  #: dynamics model: GPDynamics or the PETS EnsembleDynamics.
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
-    num_features: int = 256  #: random Fourier features per path and output (Eq. 7 prior).
+    num_features: int | None = None  #: random Fourier features per path, output (Eq. 7).
     fixed_samples: bool | None = None  #: one draw of paths and x0 per episode, not per policy step.
     path_pool: int | None = None  #: Q >= P functions drawn once per update, P per step; 0: no pool.
-    max_resample_attempts: int = 10  #: redraws when every imagined trajectory is rejected.
-    skip_patience: int = 3  #: steps in a row all rejected that end an update (docs/train.md).
+    max_resample_attempts: int | None = None  #: redraws when every trajectory is rejected.
+    skip_patience: int | None = None  #: all-rejected steps in a row that end an update.
     min_kept_fraction: float | None = None  #: undo a policy step keeping less than this share.
-    # float32 for the Panda too: with the linear mean and the joint limits its 50-step gradients
-    # stay near 1, and a policy step takes 0.46 s instead of 0.78 s at N = 950 (docs/train.md)
-    dtype: str = "float32"  #: dtype of the paths, the model env and the policy.
+    dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     compile_policy: bool = False  #: torch.compile the policy in imagined rollouts (speed only).
     num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
-    gp_max_iter: int = 100  #: GP only: L-BFGS iterations per (re)fit and output, warm-started.
+    gp_max_iter: int | None = None  #: GP only: L-BFGS iterations per (re)fit and output.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
-    gp_min_lengthscale: float | None = None  #: GP only: length-scale floor (standardised units).
+    gp_min_lengthscale: float | None = None  #: GP only: length-scale floor; 0: none.
     gp_restart: bool | None = None  #: GP only: refits start also from the default; best per output.
     # -- the policy and its optimiser ---------------------------------------------------
     num_centers: int | None = None  #: RBF centres per action dimension (Eq. 9).
     policy_lengthscale: float | None = None  #: initial length-scale of the RBF policy's features.
     init_weight_std: float | None = None  #: std of the initial RBF weights; 0: zero action.
+    center_spread: str | None = None  #: RBF centres in the task's "operating" region or p(x0).
+    fan_in_scaling: bool | None = None  #: RBF sum over sqrt(centres); off: Eq. 9.
     goal_feedback: bool | None = None  #: add LQR feedback at the task's goal, gain from the model.
     policy_steps: int | None = None  #: K, Adam steps on the PILCO loss per episode.
     select_interval: int | None = None  #: score every N steps, end with the best policy; 0: off.
     lr: float | None = None  #: Adam learning rate at the start of every episode's K steps.
-    lr_decay: float = 0.1  #: factor the learning rate decays by over the K steps.
-    clip_norm: float = 1.0  #: gradient-norm clipping threshold.
+    lr_decay: float | None = None  #: factor the learning rate decays by over the K steps.
+    clip_norm: float | None = None  #: gradient-norm clipping threshold.
     explosion_factor: float | None = None  #: guard: drop norms over this x recent median; 0: off.
-    gradient_decay: float = 1.0  #: lambda in (0, 1]: gradient through k imagined steps x lambda^k.
+    fallback: bool | None = None  #: all-rejected updates restart from the last safe policy.
+    gradient_decay: float | None = None  #: lambda in (0, 1]: gradient through k steps x lambda^k.
     reward_width_start: float | None = None  #: reward width at each update's start (task's: off).
-    reward_width_steps: float = 0.6  #: fraction of K over which it narrows to the task's.
+    reward_width_steps: float | None = None  #: fraction of K over which it narrows.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
@@ -164,8 +109,9 @@ class TrainConfig:
 
     @property
     def experiment(self) -> str:
-        """The experiment (W&B group) name."""
-        return self.name or f"{self.task}-{self.safety}"
+        """The experiment (W&B group) name; a ``module:factory`` task names it by both."""
+        task = re.sub(r"[^\w.-]+", "-", self.task)
+        return self.name or f"{task}-{self.safety}"
 
     @property
     def run_name(self) -> str:
@@ -178,32 +124,44 @@ class TrainConfig:
         return os.path.join(self.output_dir, self.run_name)
 
     def resolve(self) -> TrainConfig:
-        """A validated copy with the task defaults filled in.
+        """A validated copy with the task's recipe filled in (and the task's horizon).
 
         Raises:
-            ValueError: naming the first invalid field, its value and what is expected.
+            ValueError: naming the first invalid field, its value and what is expected; an
+                unknown task; a task without the recipe, or a recipe that sets an unknown
+                option or leaves one unset.
         """
-        if self.task not in TASKS:
+        if self.ceiling is not None:
+            _check_ceiling(self.ceiling, get_task(self.task))
+        task = self.make_task()
+        recipe = task.recipe(self.recipe)
+        unknown = sorted(set(recipe) - set(RECIPE_FIELDS))
+        if unknown:
             raise ValueError(
-                f"unknown task {self.task!r}; choose one of: {', '.join(sorted(TASKS))}."
+                f"recipe {recipe.name!r} of task {self.task!r} sets {', '.join(unknown)}, which "
+                f"a recipe cannot set; it sets these options: {', '.join(RECIPE_FIELDS)}."
             )
-        filled = {
-            key: value
-            for key, value in TASK_DEFAULTS[self.task].items()
-            if getattr(self, key) is None
-        }
-        task = get_task(self.task)
-        for key, attribute in TASK_POLICY_FIELDS.items():
-            if getattr(self, key) is None:
-                filled[key] = getattr(task, attribute)
+        missing = [
+            key
+            for key in RECIPE_FIELDS
+            if key not in recipe and key not in NONE_MEANS_OFF and getattr(self, key) is None
+        ]
+        if missing:
+            raise ValueError(
+                f"recipe {recipe.name!r} of task {self.task!r} leaves {', '.join(missing)} "
+                "unset; derive it from torchrl_safetraj.tasks.BASE, which sets every option "
+                "(docs/tasks.md#writing-a-task)."
+            )
+        filled = {key: value for key, value in recipe.items() if getattr(self, key) is None}
         if self.horizon is None:
             filled["horizon"] = task.horizon
         cfg = dataclasses.replace(self, **filled)
-        cfg._validate()
+        cfg._validate(task)
         return cfg
 
-    def _validate(self) -> None:
+    def _validate(self, task: Task) -> None:
         _choice("safety", self.safety, SAFETY_MODES)
+        _choice("center_spread", self.center_spread, CENTER_SPREADS)
         _choice("wandb", self.wandb, WANDB_MODES)
         _choice("logger", self.logger, LOGGERS)
         _choice("dtype", self.dtype, DTYPES)
@@ -225,20 +183,14 @@ class TrainConfig:
             _integer(name, getattr(self, name), minimum)
         if self.num_inducing is not None:
             _integer("num_inducing", self.num_inducing, 1)
-        if self.ceiling is not None:
-            if self.task != "panda":
-                raise ValueError(
-                    f"ceiling is an option of the panda task only (the height of its ceiling), "
-                    f"got ceiling={self.ceiling!r} with task {self.task!r}."
-                )
-            if not _is_number(self.ceiling) or not self.ceiling > 0:
-                raise ValueError(
-                    f"ceiling must be a positive number of metres above the robot base, got "
-                    f"{self.ceiling!r}."
-                )
-        if self.goal_feedback and get_task(self.task).goal_state is None:
+        if self.goal_feedback and task.goal_state is None:
             raise ValueError(
                 f"goal_feedback needs a task with a goal_state to hold; {self.task!r} has none."
+            )
+        if task.env_id is None:
+            raise ValueError(
+                f"task {self.task!r} has no real environment to train on: give the Task an "
+                "env_id, a gymnasium id its module registers (docs/tasks.md#writing-a-task)."
             )
         if self.threads is not None:
             _integer("threads", self.threads, 1)
@@ -257,10 +209,15 @@ class TrainConfig:
                 f"path_pool must be 0 (no pool) or an integer >= num_paths "
                 f"({self.num_paths}), got {self.path_pool!r}."
             )
-        for name in ("lr", "clip_norm", "policy_lengthscale", "gp_min_lengthscale"):
+        for name in ("lr", "clip_norm", "policy_lengthscale"):
             value = getattr(self, name)
             if not _is_number(value) or not value > 0:
                 raise ValueError(f"{name} must be a positive number, got {value!r}.")
+        if not _is_number(self.gp_min_lengthscale) or self.gp_min_lengthscale < 0:
+            raise ValueError(
+                "gp_min_lengthscale must be a number >= 0 (0: no floor), got "
+                f"{self.gp_min_lengthscale!r}."
+            )
         if not _is_number(self.explosion_factor) or not (
             self.explosion_factor == 0 or self.explosion_factor > 1
         ):
@@ -300,7 +257,15 @@ class TrainConfig:
             value = getattr(self, name)
             if not _is_number(value) or not 0 < value <= 1:
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")
-        for name in ("fixed_samples", "video", "progress", "goal_feedback", "gp_restart"):
+        for name in (
+            "fixed_samples",
+            "video",
+            "progress",
+            "goal_feedback",
+            "gp_restart",
+            "fallback",
+            "fan_in_scaling",
+        ):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
         for name in ("output_dir", "name"):
@@ -342,6 +307,18 @@ def field_docs() -> dict[str, str]:
     return docs
 
 
+def _check_ceiling(ceiling: Any, task: Task) -> None:
+    if not hasattr(task, "ceiling"):
+        raise ValueError(
+            f"ceiling is an option of a task with a ceiling (the panda), got ceiling={ceiling!r} "
+            f"with task {task.name!r}."
+        )
+    if not _is_number(ceiling) or not ceiling > 0:
+        raise ValueError(
+            f"ceiling must be a positive number of metres above the robot base, got {ceiling!r}."
+        )
+
+
 def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(choices)}.")
@@ -357,12 +334,13 @@ def _integer(name: str, value: Any, minimum: int) -> None:
 
 
 __all__ = [
+    "CENTER_SPREADS",
     "DTYPES",
     "GP_MEANS",
     "LOGGERS",
+    "NONE_MEANS_OFF",
+    "RECIPE_FIELDS",
     "SAFETY_MODES",
-    "TASK_DEFAULTS",
-    "TASK_POLICY_FIELDS",
     "TrainConfig",
     "WANDB_MODES",
     "WORLD_MODELS",

@@ -30,8 +30,6 @@ import torchrl_safetraj.envs  # noqa: F401  (registers the gymnasium ids)
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
-#: gymnasium id of each task's real environment.
-ENV_IDS = {"cartpole": "SafeCartPole-v0", "panda": "SafePandaReach-v0"}
 #: real rollouts that score each new policy during training (:func:`evaluation_metrics`).
 EVAL_EPISODES = 20
 
@@ -39,7 +37,8 @@ EVAL_EPISODES = 20
 def make_real_env(
     task: Task, *, render: bool = False, env_kwargs: dict[str, Any] | None = None
 ) -> EnvBase:
-    """The task's real env, ended at the first violation; ``render`` adds ``"pixels"``.
+    """The task's real env (``task.env_id``), ended at the first violation; ``render`` adds
+    ``"pixels"``.
 
     The gymnasium env is given ``task`` (its ``task`` keyword), so the real episodes score,
     and end, by the same reward and constraint as the imagined ones (a Panda task with another
@@ -52,11 +51,16 @@ def make_real_env(
         >>> sorted(env.observation_spec.keys())
         ['cost', 'observation', 'violated', 'violation']
     """
+    if task.env_id is None:
+        raise ValueError(
+            f"task {task.name!r} has no real environment: give the Task an env_id, a gymnasium "
+            "id its module registers (docs/tasks.md#writing-a-task)."
+        )
     transforms = [SafetyRejection(task.violation, terminate=True)]
     if render:
         transforms.append(PixelRenderTransform())
     env_kwargs = {"task": task, **(env_kwargs or {})}  # the env scores with this very task
-    base = GymEnv(ENV_IDS[task.name], render_mode="rgb_array" if render else None, **env_kwargs)
+    base = GymEnv(task.env_id, render_mode="rgb_array" if render else None, **env_kwargs)
     return TransformedEnv(base, Compose(*transforms))
 
 
@@ -278,7 +282,6 @@ def evaluation_metrics(
 
 
 __all__ = [
-    "ENV_IDS",
     "EVAL_EPISODES",
     "caption_frames",
     "episode_metrics",

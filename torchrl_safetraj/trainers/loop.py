@@ -206,10 +206,13 @@ def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictMo
     """The RBF policy (in the pipeline dtype) and its TensorDict actor."""
     policy = RBFPolicy.for_task(
         task,
+        recipe=config.recipe,
         num_centers=config.num_centers,
         init_weight_std=config.init_weight_std,
         init_lengthscale=config.policy_lengthscale,
         goal_feedback=config.goal_feedback,
+        center_spread=config.center_spread,
+        fan_in_scaling=config.fan_in_scaling,
     ).to(getattr(torch, config.dtype))
     return policy, TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
 
@@ -462,7 +465,7 @@ class Run:
             [p for group in exp.optimizer.param_groups for p in group["params"]],
             skip_patience=config.skip_patience,
             min_kept_fraction=config.min_kept_fraction,
-            fallback=self._fall_back,
+            fallback=self._fall_back if config.fallback else None,
         )
         if self.explosion_guard is not None:  # an update it ends takes no step: before the guard
             self.explosion_guard.register(trainer)

@@ -196,8 +196,11 @@ def connect(address: str | None) -> Callable[[], None]:
         return lambda: None
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     try:
-        if address is None:
-            ray.init(include_dashboard=False, **quiet)
+        if address is None:  # workers import a "module:factory" task from here, as the CLI
+            path = os.pathsep.join(p for p in (os.getcwd(), os.environ.get("PYTHONPATH")) if p)
+            ray.init(
+                include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": path}}, **quiet
+            )
         else:
             ray.init(address=address, **quiet)
     except (ConnectionError, RuntimeError, ValueError) as err:
