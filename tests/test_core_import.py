@@ -230,3 +230,31 @@ def test_pyproject_lists_every_import():
                 unlisted.append(f"{relative} ({part}) imports {sorted(modules)} of {dist}")
     assert unlisted == []
     assert {_normalise(d) for d in APP_MODULES.values()} == _requirements(project, "app")
+
+
+def test_panda_task_without_the_extra_names_it(monkeypatch):
+    from torchrl_safetraj.tasks import get_task
+
+    _hide(monkeypatch, "pybullet_data", "pytorch_kinematics")
+    monkeypatch.delitem(sys.modules, "torchrl_safetraj.tasks.panda", raising=False)
+    with pytest.raises(ImportError, match=PANDA_MESSAGE):
+        get_task("panda")
+
+
+def test_the_command_without_the_app_extra_says_one_line():
+    """``safetraj`` (``python -m torchrl_safetraj``) with ``[app]`` missing: one line, code 1."""
+    script = (
+        "import runpy, sys\n"
+        "for name in ('yaml', 'wandb', 'ray'):\n"  # ray (of [sweep]) needs yaml
+        "    sys.modules[name] = None\n"
+        "sys.argv = ['safetraj', '--help']\n"
+        "runpy.run_module('torchrl_safetraj', run_name='__main__')\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [
+        "safetraj: the command line needs the [app] extra (missing: wandb, pyyaml): "
+        "pip install 'torchrl-safetraj[app]'"
+    ]

@@ -21,9 +21,13 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from torchrl_safetraj.tasks import TASKS, Recipe, get_task
-from torchrl_safetraj.trainers import setup, sweep
-from torchrl_safetraj.trainers.config import (
+from torchrl_safetraj._extras import MissingExtraError, require_app
+
+require_app()  # without the [app] extra: one line naming it (SystemExit), not a traceback
+
+from torchrl_safetraj.tasks import TASKS, Recipe, get_task  # noqa: E402
+from torchrl_safetraj.trainers import setup, sweep  # noqa: E402
+from torchrl_safetraj.trainers.config import (  # noqa: E402
     CENTER_SPREADS,
     DTYPES,
     GP_MEANS,
@@ -35,7 +39,7 @@ from torchrl_safetraj.trainers.config import (
     TrainConfig,
     field_docs,
 )
-from torchrl_safetraj.trainers.run_dir import RunDir, RunError
+from torchrl_safetraj.trainers.run_dir import RunDir, RunError  # noqa: E402
 
 #: options that may change when a run is resumed (all others must match the saved run);
 #: a larger ``episodes`` extends it.
@@ -86,7 +90,12 @@ def _recipe_default(name: str, recipes: dict[str, Recipe]) -> str:
 def _add_config_options(parser: argparse.ArgumentParser) -> None:
     docs = field_docs()
     defaults = TrainConfig()
-    recipes = {name: get_task(name).recipe() for name in TASKS}
+    recipes = {}
+    for name in TASKS:  # the help shows the recipes of the tasks whose extras are installed
+        try:
+            recipes[name] = get_task(name).recipe()
+        except MissingExtraError:
+            pass
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
@@ -563,7 +572,7 @@ def _main(argv: Sequence[str] | None) -> int:
     try:  # validation only: errors past this point are bugs and keep their traceback
         args = parser.parse_args(argv)
         execute = COMMANDS[args.command][1](args)
-    except ValueError as err:  # bad input: one line, nothing created
+    except (ValueError, MissingExtraError) as err:  # bad input or a missing extra: one line
         print(f"safetraj: error: {err}", file=sys.stderr)
         return 2
     try:

@@ -6,6 +6,7 @@ import importlib
 import inspect
 from collections.abc import Callable
 
+from torchrl_safetraj._extras import MissingExtraError
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.tasks.recipe import BASE, PAPER, Recipe
@@ -66,6 +67,8 @@ def task_factory(name: str) -> Callable[..., Task]:
         )
     try:
         module = importlib.import_module(module_name)
+    except MissingExtraError:  # a task of an extra that is not installed: the error names it
+        raise
     except ImportError as error:
         raise ValueError(
             f"cannot import the module {module_name!r} of task {name!r} ({error}); is it on "

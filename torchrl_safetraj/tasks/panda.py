@@ -37,14 +37,19 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import pybullet_data
-import pytorch_kinematics as pk
 import torch
-from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_core
 from torch import Tensor
 
+from torchrl_safetraj._extras import PANDA_NEEDS, missing_extra
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.tasks.recipe import BASE, PAPER, Recipe
+
+try:  # the [panda] extra; this module is imported only when the Panda is asked for
+    import pybullet_data
+    import pytorch_kinematics as pk
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_core
+except ModuleNotFoundError as error:
+    raise missing_extra("panda", PANDA_NEEDS, error) from error
 
 URDF_PATH = os.path.join(pybullet_data.getDataPath(), "franka_panda/panda.urdf")
 EE_LINK = "panda_grasptarget"
