@@ -109,6 +109,27 @@ def test_evaluate_prints_return_success_and_the_rates(tiny_run, tmp_path):
     assert video.stat().st_size > 0
 
 
+def test_evaluate_behind_a_shield_that_never_acts_runs_the_policys_episodes(tiny_run):
+    plain = safetraj("evaluate", str(tiny_run.path), "--episodes", "2")
+    shielded = safetraj(
+        "evaluate", str(tiny_run.path), "--episodes", "2", "--shield", "--shield-threshold", "1"
+    )
+    assert shielded.returncode == 0, shielded.stderr
+    lines = shielded.stdout.strip().splitlines()
+    assert all(line.endswith(", interventions 0") for line in lines[:2])
+    returns = [line.split(", steps")[0] for line in lines[:2]]
+    assert returns == [line.split(", steps")[0] for line in plain.stdout.splitlines()[:2]]
+    assert ", shield interventions 0 in " in lines[2]
+
+
+def test_evaluate_refuses_a_shield_without_paths(capsys, tiny_run):
+    assert_one_line_error(
+        capsys,
+        ["evaluate", str(tiny_run.path), "--shield", "--shield-paths", "0"],
+        "SafetyShield: num_paths must be",
+    )
+
+
 def test_certify_prints_the_bound_and_saves_the_report(tiny_run):
     result = safetraj("certify", str(tiny_run.path), "--rollouts", "40", "--confidence", "0.9")
     assert result.returncode == 0, result.stderr

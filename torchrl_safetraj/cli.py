@@ -194,6 +194,25 @@ def _add_evaluate(commands) -> None:
         "spread x2, the robot of episode i drawn from seed SEED + i; the settings, robots and "
         "results are saved as RUN_DIR/evaluation-perturbed.json (panda only; no --video)",
     )
+    evaluate.add_argument(
+        "--shield",
+        action="store_true",
+        help="run the policy behind a SafetyShield on the run's last model: at every step, "
+        "the task's backup action where the model predicts a violation within the look-ahead "
+        "(docs/safety.md); prints each episode's interventions",
+    )
+    evaluate.add_argument(
+        "--shield-horizon", type=int, default=10, metavar="H",
+        help="the shield's look-ahead in steps (default: 10)",
+    )  # fmt: skip
+    evaluate.add_argument(
+        "--shield-paths", type=int, default=64, metavar="M",
+        help="the shield's model paths per look-ahead (default: 64)",
+    )  # fmt: skip
+    evaluate.add_argument(
+        "--shield-threshold", type=float, default=0.05, metavar="P",
+        help="the predicted violation probability above which the shield acts (default: 0.05)",
+    )  # fmt: skip
 
 
 def _add_certify(commands) -> None:
@@ -420,6 +439,8 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
     from torchrl_safetraj.trainers.loop import load_policy
 
     task, actor = load_policy(config, run)
+    if args.shield:
+        actor = _shield(args, config, run, task, actor)
     if args.perturb:
         return _evaluate_perturbed(args, run, task, actor)
 
@@ -427,10 +448,28 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
         results, _ = evaluate_policy(
             task, actor, episodes=args.episodes, seed=args.seed, video_path=args.video
         )
-        _print_evaluation(run, results, args.video)
+        _print_evaluation(run, results, args.video, shielded=args.shield)
         return 0
 
     return execute
+
+
+def _shield(args: argparse.Namespace, config, run: RunDir, task, actor):
+    """The run's actor behind a :class:`SafetyShield` on the run's last model."""
+    from torchrl_safetraj.safety import SafetyShield
+    from torchrl_safetraj.trainers.loop import load_model
+
+    model, world_model = load_model(config, run)
+    return SafetyShield(
+        actor,
+        model,
+        task,
+        horizon=args.shield_horizon,
+        num_paths=args.shield_paths,
+        threshold=args.shield_threshold,
+        dtype=world_model.dtype,
+        sample_kwargs=world_model.sample_kwargs,
+    )
 
 
 def _evaluate_perturbed(args: argparse.Namespace, run: RunDir, task, actor) -> Callable[[], int]:
@@ -448,7 +487,7 @@ def _evaluate_perturbed(args: argparse.Namespace, run: RunDir, task, actor) -> C
         results, robots = evaluate_perturbed(
             task, actor, perturbation=perturbation, episodes=args.episodes, seed=args.seed
         )
-        _print_evaluation(run, results, None)
+        _print_evaluation(run, results, None, shielded=args.shield)
         report = {
             "perturbation": perturbation.to_dict(),
             "ceiling": getattr(task, "ceiling", None),
@@ -462,7 +501,9 @@ def _evaluate_perturbed(args: argparse.Namespace, run: RunDir, task, actor) -> C
     return execute
 
 
-def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> None:
+def _print_evaluation(
+    run: RunDir, results: list[dict], video: Path | None, *, shielded: bool = False
+) -> None:
     from torchrl_safetraj.trainers.evaluate import summarise
 
     for index, result in enumerate(results):
@@ -471,6 +512,7 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
             f"success {bool(result['success'])}, holds at end {bool(result['holds_at_end'])}, "
             f"violation {bool(result['violation'])}, final distance "
             f"{result['final_distance']:.3f}, min margin {result['min_margin']:.3f}"
+            + (f", interventions {result['interventions']}" if shielded else "")
         )
     summary = summarise(results)
     print(
@@ -479,6 +521,12 @@ def _print_evaluation(run: RunDir, results: list[dict], video: Path | None) -> N
         f"violation rate {summary['violation_rate']:.0%} "
         f"({summary['violations']}/{summary['episodes']} episodes), mean final distance "
         f"{summary['mean_final_distance']:.3f}, smallest margin {summary['min_margin']:.3f}"
+        + (
+            f", shield interventions {summary['interventions']} in "
+            f"{sum(r['env_steps'] for r in results)} steps"
+            if shielded
+            else ""
+        )
     )
     if video is not None:
         print(f"video: {video}")

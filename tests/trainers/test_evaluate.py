@@ -55,7 +55,10 @@ def test_episode_metrics_of_a_held_upright_pole():
         "final_distance": pytest.approx(0.0, abs=1e-12),
         "min_margin": 0.5,  # the cart never left x = 0
         "env_steps": 12,
+        "interventions": 0,  # no shield wrote "shield_intervened"
     }
+    shielded = traj.clone().set("shield_intervened", torch.tensor([[True], [False]] * 6))
+    assert episode_metrics(task, shielded)["interventions"] == 6
 
 
 def test_episode_metrics_of_a_pole_held_mid_episode_then_dropped():
@@ -127,7 +130,7 @@ def test_summarise():
     for result, holds, violation, margin in zip(
         results, (1.0, 0.0, 0.0), (0.0, 1.0, 1.0), (0.2, -0.1, 0.05), strict=True
     ):
-        result.update(holds_at_end=holds, violation=violation, min_margin=margin)
+        result.update(holds_at_end=holds, violation=violation, min_margin=margin, interventions=2)
     assert summarise(results) == {
         "episodes": 3,
         "mean_return": 2.0,
@@ -138,6 +141,7 @@ def test_summarise():
         "violation_rate": pytest.approx(2 / 3),
         "violations": 2,
         "min_margin": -0.1,
+        "interventions": 6,
     }
 
 

@@ -27,6 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.record import PixelRenderTransform
 
 import torchrl_safetraj.envs  # noqa: F401  (registers the gymnasium ids)
+from torchrl_safetraj.safety import SafetyShield
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
@@ -78,7 +79,9 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         ``holds_at_end`` (0/1: :meth:`Task.success` and :meth:`Task.holds_at_end` on the
         visited states ``x_0 .. x_T``), ``final_distance`` (``task.target_distance(x_T)``),
         ``min_margin`` (the smallest :meth:`Task.margin` over ``x_0 .. x_T``: how close the
-        episode came to the constraint, ``<= 0`` if it broke it) and ``env_steps`` (``T``).
+        episode came to the constraint, ``<= 0`` if it broke it), ``env_steps`` (``T``) and
+        ``interventions`` (the steps a :class:`~torchrl_safetraj.safety.SafetyShield`
+        replaced the policy's action: its ``"shield_intervened"``; 0 without a shield).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -102,6 +105,7 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         "final_distance": float(task.target_distance(states[-1])),
         "min_margin": float(task.margin(states).min()),
         "env_steps": int(episode.numel()),
+        "interventions": int(episode.get("shield_intervened", torch.zeros(())).sum()),
     }
 
 
@@ -130,6 +134,9 @@ def evaluate_policy(
     Returns:
         one :func:`episode_metrics` dict per episode, and the first episode's frames
         ``(T + 1, H, W, 3)`` uint8 (``None`` without ``video_path``).
+
+    A :class:`~torchrl_safetraj.safety.SafetyShield` policy draws fresh paths for each
+    episode (:meth:`~torchrl_safetraj.safety.SafetyShield.resample`).
     """
     if env is None:
         env = make_real_env(task, render=video_path is not None)
@@ -137,6 +144,8 @@ def evaluate_policy(
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for index in range(episodes):
             env.set_seed(seed + index)
+            if isinstance(policy, SafetyShield):
+                policy.resample()
             traj = env.rollout(task.horizon, policy, break_when_any_done=True)
             results.append(episode_metrics(task, traj))
             if index == 0 and video_path is not None:
@@ -219,7 +228,8 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
         ``episodes``, ``mean_return``, ``mean_task_return``, ``mean_final_distance``, the
         fractions of episodes that succeed (``success_rate``), hold at the end
         (``holds_at_end_rate``) and violate (``violation_rate``), the number of violating
-        episodes (``violations``) and the smallest ``min_margin`` of any episode.
+        episodes (``violations``), the smallest ``min_margin`` of any episode and the
+        shield's ``interventions`` summed.
     """
     n = len(results)
 
@@ -236,6 +246,7 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
         "violation_rate": mean("violation"),
         "violations": int(sum(r["violation"] for r in results)),
         "min_margin": min(r["min_margin"] for r in results),
+        "interventions": int(sum(r["interventions"] for r in results)),
     }
 
 
