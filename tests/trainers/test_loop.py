@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import hashlib
 import json
 import math
 import os
@@ -562,26 +563,22 @@ def test_a_full_disk_during_a_checkpoint_stops_the_run_with_the_previous_one_int
     assert [r["episode"] for r in resumed.train()] == [-1, 0]
 
 
-def test_a_checkpoint_of_an_older_safetraj_still_resumes_and_extends(finished, tmp_path):
-    """Checkpoints written before UpdateProgress (and files.json) existed."""
-    config, run, _, _, rows = finished
+def test_a_checkpoint_of_another_version_is_refused(finished, tmp_path):
+    """A checkpoint that lacks a component of this run (written by another version)."""
+    config, run, _, _, _ = finished
     copy = RunDir(shutil.copytree(run.path, tmp_path / "copy"))
     for path in (copy.checkpoint_path, copy.previous_checkpoint_path):
         manifest = json.loads((path / "manifest.json").read_text())
         manifest["components"].pop("trainer_module.update_progress")
-        manifest["components"].pop("trainer_module.lr_scheduler")  # LRDecay kept no state
         (path / "manifest.json").write_text(json.dumps(manifest))
-        (path / "files.json").unlink()
-    session = Run(dataclasses.replace(config, episodes=3), copy, resume=True)
-    assert session.exp.state.episodes_done == 3
-    assert len(session.exp.replay_buffer) == rows[-1]["total_env_steps"]
-    assert session.update.pending  # no update ran after the old last episode
-    session.run.unlock()
-    shutil.rmtree(copy.checkpoint_path)  # the one before: written after an update
-    with pytest.warns(RuntimeWarning, match=r"checkpoint is missing; resuming from the previous"):
-        session = Run(config, copy, resume=True)
-    assert session.exp.state.episodes_done == 2 and not session.update.pending
-    session.run.unlock()
+        files = json.loads((path / "files.json").read_text())
+        files["manifest.json"] = [
+            (path / "manifest.json").stat().st_size,
+            hashlib.sha256((path / "manifest.json").read_bytes()).hexdigest(),
+        ]
+        (path / "files.json").write_text(json.dumps(files))
+    with pytest.raises(RunError, match=r"cannot resume from .*update_progress.*another version"):
+        Run(dataclasses.replace(config, episodes=3), copy, resume=True)
 
 
 def test_the_ensemble_world_model_trains_checkpoints_and_resumes(tmp_path):

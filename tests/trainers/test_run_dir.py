@@ -55,24 +55,16 @@ def test_metrics_round_trip_keeps_nan_ints_and_text(tmp_path, config):
     assert header == ",".join(METRIC_COLUMNS)
 
 
-def test_a_metrics_file_of_an_older_version_reads_its_gp_fit_column_as_model_fit(tmp_path, config):
-    run = RunDir.create(tmp_path / "run", config)
-    run.append_metrics(_row(0, model_fit_s=2.5))
-    old = run.metrics_path.read_text().replace("model_fit_s", "gp_fit_s")
-    run.metrics_path.write_text(old)
-    assert run.read_metrics()[0]["model_fit_s"] == 2.5
-    run.append_metrics(_row(1, model_fit_s=3.0))  # rewritten with today's header
-    assert [r["model_fit_s"] for r in run.read_metrics()] == [2.5, 3.0]
-    assert "gp_fit_s" not in run.metrics_path.read_text()
-
-
 def test_a_metrics_file_without_todays_columns_cannot_be_continued(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     run.append_metrics(_row(0))
-    run.check_metrics_columns()  # today's file, and one with only a renamed column, pass
-    run.metrics_path.write_text(run.metrics_path.read_text().replace("model_fit_s", "gp_fit_s"))
-    run.check_metrics_columns()
-    header, row = run.metrics_path.read_text().splitlines()
+    run.check_metrics_columns()  # today's file passes
+    today = run.metrics_path.read_text()
+    run.metrics_path.write_text(today.replace("model_fit_s", "gp_fit_s"))  # an older name
+    with pytest.raises(ValueError, match=r"lacks the columns \['model_fit_s'\]"):
+        run.check_metrics_columns()
+    run.metrics_path.write_text(today)
+    header, row = today.splitlines()
     keep = [i for i, key in enumerate(header.split(",")) if key != "min_margin"]
     drop = lambda line: ",".join(line.split(",")[i] for i in keep)  # noqa: E731
     run.metrics_path.write_text(f"{drop(header)}\n{drop(row)}\n")
@@ -258,6 +250,14 @@ def test_no_usable_checkpoint_is_an_error_naming_both(two_checkpoints):
         ValueError,
         match=r"no usable checkpoint: .*checkpoint is damaged: .* does not match its checksum; .*checkpoint.prev is damaged",
     ):
+        run.latest_checkpoint()
+
+
+def test_a_checkpoint_without_a_file_list_is_refused(two_checkpoints):
+    run = two_checkpoints  # another version's checkpoints: no files.json to verify them by
+    for path in (run.checkpoint_path, run.previous_checkpoint_path):
+        (path / "files.json").unlink()
+    with pytest.raises(ValueError, match=r"no usable checkpoint: .*checkpoint has no files.json"):
         run.latest_checkpoint()
 
 

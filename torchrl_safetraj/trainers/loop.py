@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.checkpoint import Checkpoint
+from torchrl.checkpoint import Checkpoint, CheckpointError
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorDictRoundRobinWriter
 from torchrl.envs import Compose, EnvBase, TransformedEnv
@@ -42,7 +42,7 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase, Upda
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.ensemble import EnsembleDynamics
 from torchrl_safetraj.models.gp import GPDynamics
-from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.tasks.base import Task
@@ -110,7 +110,6 @@ def build(config: TrainConfig) -> Experiment:
         (torch.Size([4]), 'rejection')
         >>> exp.collector.shutdown()
     """
-    torch.set_flush_denormal(True)  # far-apart kernel rows are subnormal: 20x slower fits
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     task = config.make_task()
@@ -199,7 +198,9 @@ def make_world_model(
         restart=config.gp_restart,
         max_iter=config.gp_max_iter,
     )
-    return gp, GPWorldModel(gp, num_features=config.num_features, dtype=dtype)
+    return gp, PathwiseWorldModel(
+        gp, sample_kwargs={"num_features": config.num_features}, dtype=dtype
+    )
 
 
 def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictModule]:
@@ -528,24 +529,24 @@ class Run:
 
     def _load(self, path) -> None:
         """Loads the checkpoint at ``path``; a run extended with more episodes loads its
-        replay buffer at the saved size, then moves it into the larger one. A checkpoint of
-        an older safetraj (no ``update_progress``) was written after an episode's update; one
-        without ``lr_scheduler`` (before the TorchRL scheduler hook) loads the rest, and the
-        optimizer's saved learning rate carries on."""
+        replay buffer at the saved size, then moves it into the larger one.
+
+        Raises:
+            RunError: if the checkpoint lacks a component of this run (another version).
+        """
         buffer = self.exp.replay_buffer
         size = buffer.storage.max_size
         saved = self.run.checkpoint_metadata(path).get("replay_capacity", size)
         if saved != size:
             _replace_storage(buffer, saved)
-        components = Checkpoint.manifest(path)["components"]
-        legacy = "trainer_module.update_progress" not in components
-        older = legacy or "trainer_module.lr_scheduler" not in components
-        if self.selection is not None:  # a checkpoint of a safetraj before --select-interval
-            older = older or "trainer_module.best_imagined_policy" not in components
-        self.trainer.load_from_file(path, strict="warn" if older else None)
-        if legacy:  # written by an older safetraj: after an episode and its update, if any
-            state = self.exp.state
-            self.update.finished_after = state.episodes_done if state.update else -1
+        try:
+            self.trainer.load_from_file(path)
+        except CheckpointError as err:
+            raise RunError(
+                f"cannot resume from {path}: {err}; it was written by another version of "
+                "torchrl_safetraj or with other options: start a new run (its config.yaml is a "
+                "--config file)."
+            ) from err
         if saved != size:
             data = buffer[:]
             _replace_storage(buffer, size)

@@ -235,7 +235,7 @@ class RunDir:
         if not self.metrics_path.exists():
             return
         with open(self.metrics_path, newline="") as f:
-            header = {LEGACY_COLUMNS.get(key, key) for key in next(csv.reader(f), [])}
+            header = set(next(csv.reader(f), []))
         missing = [key for key in METRIC_COLUMNS if key not in header]
         if missing:
             raise ValueError(
@@ -392,7 +392,7 @@ def _checkpoint_problem(path: Path) -> str | None:
     try:
         Checkpoint.manifest(path)
         if not (path / _FILES).exists():
-            return None  # written before safetraj kept file lists: nothing to check
+            return f"has no {_FILES} (written by another version of torchrl_safetraj, or damaged)"
         with open(path / _FILES) as f:
             expected = json.load(f)
     except (OSError, ValueError, RuntimeError) as err:
@@ -414,14 +414,9 @@ def _format(value) -> str:
     return str(value)
 
 
-#: columns renamed since a run folder may have been written: old name -> new name.
-LEGACY_COLUMNS = {"gp_fit_s": "model_fit_s"}
-
-
 def _parse(row: dict) -> dict:
     out = {}
     for key, value in row.items():
-        key = LEGACY_COLUMNS.get(key, key)
         if key in _TEXT_COLUMNS:
             out[key] = value
         elif key in _INT_COLUMNS and value not in ("", "nan"):
