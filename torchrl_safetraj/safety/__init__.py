@@ -1,5 +1,6 @@
 """Safety of a learned policy beyond the optimiser: a confidence bound on its violation
-probability from imagined rollouts (:class:`SafetyCertificate`), and a runtime shield that
+probability from imagined rollouts (:class:`SafetyCertificate`), a gate that runs a policy on
+the real system only when its bound is low enough (:class:`DeploymentGate`), and a runtime shield that
 looks ahead on the model at every real step and falls back to the task's backup action
 (:class:`SafetyShield`)."""
 
@@ -9,11 +10,15 @@ from torchrl_safetraj.safety.certificate import (
     SafetyCertificate,
     clopper_pearson_upper,
 )
+from torchrl_safetraj.safety.gate import DEPLOYED, DeploymentGate, GateDecision
 from torchrl_safetraj.safety.shield import SafetyShield
 
 __all__ = [
+    "DEPLOYED",
     "MARGIN_QUANTILES",
     "Certificate",
+    "DeploymentGate",
+    "GateDecision",
     "SafetyCertificate",
     "SafetyShield",
     "clopper_pearson_upper",

@@ -1,0 +1,85 @@
+"""DeploymentGate: what a real episode runs, by the certified bound of the update's policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_safetraj.safety import DeploymentGate
+
+F64 = torch.float64
+
+
+class _Push(nn.Module):
+    """A constant force ``u = push`` (a parameter, so the gate keeps and swaps it)."""
+
+    def __init__(self, push: float) -> None:
+        super().__init__()
+        self.push = nn.Parameter(torch.tensor([push], dtype=F64))
+
+    def forward(self, observation):
+        return self.push.expand(*observation.shape[:-1], 1)
+
+
+@pytest.fixture
+def gated(box_task, make_linear_gp):
+    """The double integrator of the test mocks with exact paths (zero offsets), so a still
+    policy never leaves the box and a push of 1 leaves it within 20 steps: bounds are those
+    of k = 0 and k = N."""
+    actor = TensorDictModule(_Push(0.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(200, 2, dtype=F64)])
+    gate = DeploymentGate(actor, model, box_task, max_violation_prob=0.05, rollouts=200, horizon=20)
+    return gate, actor
+
+
+def test_a_policy_that_passes_runs_and_is_kept(gated):
+    gate, actor = gated
+    decision = gate.decide()
+    assert decision.deployed == "learned" and decision.certificate.violations == 0
+    assert decision.bound == pytest.approx(1 - 0.05 ** (1 / 200))
+    assert torch.equal(gate.certified["module.push"], torch.tensor([0.0], dtype=F64))
+
+
+def test_a_failing_policy_runs_the_backup_until_one_is_certified_then_that_one(gated, box_task):
+    gate, actor = gated
+    with torch.no_grad():
+        actor.module.push.fill_(1.0)
+    first = gate.decide()
+    assert first.deployed == "backup" and first.certificate.violations == 200
+    td = TensorDict(observation=torch.tensor([0.3, 0.2], dtype=F64))
+    with gate.deployment(first):
+        assert torch.equal(gate(td.clone())["action"], box_task.backup_action(td["observation"]))
+    assert gate(td.clone())["action"].item() == 1.0  # the actor again after the episode
+
+    with torch.no_grad():
+        actor.module.push.fill_(0.0)
+    assert gate.decide().deployed == "learned"
+    with torch.no_grad():
+        actor.module.push.fill_(1.0)
+    later = gate.decide()
+    assert later.deployed == "certified"
+    with gate.deployment(later):
+        assert gate(td.clone())["action"].item() == 0.0  # the certified still policy
+    assert actor.module.push.item() == 1.0  # the search goes on from its own policy
+
+
+def test_the_kept_policy_is_in_the_state_dict(gated, box_task, make_linear_gp):
+    gate, actor = gated
+    gate.decide()
+    state = gate.state_dict()
+    fresh_actor = TensorDictModule(_Push(1.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(200, 2, dtype=F64)])
+    fresh = DeploymentGate(fresh_actor, model, box_task, max_violation_prob=0.05)
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.certified["module.push"], torch.tensor([0.0], dtype=F64))
+
+
+@pytest.mark.parametrize("eps", [0.0, 1.0, -0.1, True, "0.1"])
+def test_bad_thresholds_are_refused(box_task, make_linear_gp, eps):
+    actor = TensorDictModule(_Push(0.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(4, 2, dtype=F64)])
+    with pytest.raises(ValueError, match=r"max_violation_prob must be a probability in \(0, 1\)"):
+        DeploymentGate(actor, model, box_task, max_violation_prob=eps)

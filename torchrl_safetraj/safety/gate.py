@@ -1,0 +1,184 @@
+"""A deployment gate: certify each new policy before it runs on the real system.
+
+The policy search of the paper (Sec. IV) proposes a policy after every model refit and runs it
+on the real system. The gate puts a :class:`~torchrl_safetraj.safety.SafetyCertificate`
+between the two: the update's policy runs only if the one-sided Clopper-Pearson bound on its
+violation probability under the model, from ``N`` rollouts on fresh paths, is at most
+``max_violation_prob``. Otherwise the episode runs the last policy that was certified, or,
+before any was, the task's backup action (:meth:`~torchrl_safetraj.tasks.base.Task.
+backup_action`): an initial policy is not safe by itself.
+
+==========================  ============================================================
+``deployed``                what the real episode runs
+==========================  ============================================================
+``"learned"``               the update's policy: its bound is ``<= max_violation_prob``
+``"certified"``             the last policy whose bound was (its parameters, swapped in
+                            for the episode by :meth:`DeploymentGate.deployment`)
+``"backup"``                ``task.backup_action(x)`` at every step (no policy certified)
+==========================  ============================================================
+
+The search goes on from the update's policy either way: the gate chooses what runs on the
+robot, not what the optimiser starts from.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from torchrl_safetraj.safety.certificate import Certificate, SafetyCertificate
+from torchrl_safetraj.tasks.base import Task
+
+#: what a gated episode can run, in the order the gate prefers them.
+DEPLOYED = ("learned", "certified", "backup")
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """The gate's verdict on one policy: what runs, and the certificate behind it."""
+
+    deployed: str
+    certificate: Certificate
+
+    @property
+    def bound(self) -> float:
+        """The certified upper bound on the update's policy's violation probability."""
+        return self.certificate.bound
+
+
+class DeploymentGate(nn.Module):
+    """Certifies the update's policy and decides what the next real episode runs.
+
+    Args:
+        actor: the learned policy as a TensorDict module writing the action from the
+            observation (its parameters are the ones certified, kept and swapped).
+        model: the dynamics model the updates optimise on (the documented contract; refit
+            in place between decisions, its paths drawn afresh for each).
+        task: the task (``p(x_0)``, the constraint, the backup action).
+
+    Keyword Args:
+        max_violation_prob: the largest bound a policy may have to run (``EPS`` in ``(0, 1)``).
+        rollouts: ``N``, imagined rollouts per certificate.
+        confidence: ``1 - delta`` of the bound.
+        horizon: ``T`` (default: the task's).
+        dtype: the pipeline dtype (default: the model's).
+        sample_kwargs: extra arguments of ``model.sample_paths``.
+
+    ``forward(tensordict)`` is the policy the real episode runs: the actor, or the backup
+    action while :meth:`deployment` of a ``"backup"`` decision is active. The kept parameters
+    are in the module's state (``state_dict``), so a checkpoint resumes with them.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> from torchrl_safetraj.tasks import get_task
+        >>> task = get_task("cartpole")
+        >>> _ = torch.manual_seed(0)
+        >>> obs = 0.1 * torch.randn(40, 4, dtype=torch.float64)
+        >>> act = torch.randn(40, 1, dtype=torch.float64)
+        >>> data = TensorDict(observation=obs, action=act, batch_size=[40])
+        >>> data["next", "observation"] = obs + 0.05 * torch.sin(obs) + 0.01 * act
+        >>> gp = GPDynamics(4, 1).fit(data)
+        >>> push = TensorDictModule(torch.nn.Linear(4, 1).double(), ["observation"], ["action"])
+        >>> _ = push.module.bias.data.fill_(10.0)  # full force to the right: leaves the track
+        >>> gate = DeploymentGate(push, gp, task, max_violation_prob=0.05, rollouts=64, horizon=20)
+        >>> decision = gate.decide()
+        >>> decision.deployed, decision.bound > 0.05  # nothing certified yet: the brake runs
+        ('backup', True)
+        >>> at = TensorDict(observation=torch.tensor([0.2, 0.0, 0.0, 0.0], dtype=torch.float64))
+        >>> with gate.deployment(decision):  # the brake toward the centre: -20 N/m x 0.2 m
+        ...     gate(at).get("action")
+        tensor([-4.], dtype=torch.float64)
+    """
+
+    def __init__(
+        self,
+        actor: TensorDictModuleBase,
+        model: nn.Module,
+        task: Task,
+        *,
+        max_violation_prob: float,
+        rollouts: int = 1000,
+        confidence: float = 0.95,
+        horizon: int | None = None,
+        dtype: torch.dtype | None = None,
+        sample_kwargs: dict | None = None,
+    ) -> None:
+        super().__init__()
+        if isinstance(max_violation_prob, bool) or not (
+            isinstance(max_violation_prob, (int, float)) and 0.0 < max_violation_prob < 1.0
+        ):
+            raise ValueError(
+                "DeploymentGate: max_violation_prob must be a probability in (0, 1), got "
+                f"{max_violation_prob!r}; a policy runs if its certified bound is at most it."
+            )
+        self.actor = actor
+        self.task = task
+        self.max_violation_prob = float(max_violation_prob)
+        self.certify = SafetyCertificate(
+            model,
+            task,
+            rollouts=rollouts,
+            confidence=confidence,
+            horizon=horizon,
+            dtype=dtype,
+            sample_kwargs=sample_kwargs,
+        )
+        self.certified: dict[str, torch.Tensor] | None = None
+        self.backup_active = False
+        self.in_keys = actor.in_keys
+        self.out_keys = actor.out_keys
+
+    def decide(self) -> GateDecision:
+        """Certifies the actor's current parameters under the model (fresh paths) and keeps
+        them if they pass."""
+        certificate = self.certify(self.actor)
+        if certificate.bound <= self.max_violation_prob:
+            self.certified = _copy(self.actor.state_dict())
+            return GateDecision("learned", certificate)
+        return GateDecision("backup" if self.certified is None else "certified", certificate)
+
+    @contextmanager
+    def deployment(self, decision: GateDecision) -> Iterator[None]:
+        """While active, :meth:`forward` runs what ``decision`` deploys; on exit the actor
+        has the update's parameters again."""
+        if decision.deployed not in DEPLOYED:
+            raise ValueError(
+                f"DeploymentGate: unknown deployment {decision.deployed!r}; one of {DEPLOYED}."
+            )
+        learned = _copy(self.actor.state_dict())
+        if decision.deployed == "certified":
+            self.actor.load_state_dict(self.certified)
+        self.backup_active = decision.deployed == "backup"
+        try:
+            yield
+        finally:
+            self.backup_active = False
+            self.actor.load_state_dict(learned)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.backup_active:  # a Python bool, set once per episode
+            observation = tensordict.get(self.in_keys[0])
+            return tensordict.set(self.out_keys[0], self.task.backup_action(observation))
+        return self.actor(tensordict)
+
+    def get_extra_state(self) -> dict:
+        return {"certified": self.certified}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.certified = state["certified"]
+
+
+def _copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {key: value.detach().clone() for key, value in state.items()}
+
+
+__all__ = ["DEPLOYED", "DeploymentGate", "GateDecision"]
