@@ -213,7 +213,7 @@ def assert_one_line_error(capsys, argv, message: str) -> str:
     [
         (
             ["--task", "hopper"],
-            "Unknown task 'hopper'; valid tasks are: cartpole, panda, or 'package.module:factory'",
+            "Unknown task 'hopper'; valid tasks are: cartpole, panda, panda-low-ceiling, or 'package.module:factory'",
         ),
         (["--safety", "shield"], "unknown safety 'shield'; choose one of: rejection"),
         (["--episodes", "-3"], "episodes must be an integer >= 1, got -3"),

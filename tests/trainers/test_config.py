@@ -127,7 +127,10 @@ def test_names_and_paths():
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"task": "hopper"}, r"Unknown task 'hopper'; valid tasks are: cartpole, panda, or "),
+        (
+            {"task": "hopper"},
+            r"Unknown task 'hopper'; valid tasks are: cartpole, panda, panda-low-ceiling, or ",
+        ),
         ({"task": "no_such_module:make"}, r"cannot import the module 'no_such_module' of task"),
         ({"center_spread": "wide"}, r"unknown center_spread 'wide'; choose one of: operating"),
         ({"fallback": 1}, r"fallback must be true or false, got 1"),
@@ -220,3 +223,11 @@ def test_every_resolved_value_of_each_recipe_is_the_documented_one():
 
     for name, cells in rows.items():
         assert cells == [shown(getattr(cfg, name)) for cfg in configs], name
+
+
+def test_the_low_ceiling_panda_is_the_panda_at_0_52_m_with_three_random_episodes():
+    low = TrainConfig(task="panda-low-ceiling").resolve()
+    spelled = TrainConfig(task="panda", ceiling=0.52, random_episodes=3).resolve()
+    assert dataclasses.replace(low, task="panda") == dataclasses.replace(spelled, ceiling=None)
+    assert low.make_task().ceiling == spelled.make_task().ceiling == 0.52
+    assert TrainConfig(task="panda-low-ceiling", recipe="paper").resolve().random_episodes == 1

@@ -74,3 +74,13 @@ def test_a_task_without_a_perturbation_model_is_refused_before_any_episode():
         evaluate_perturbed(
             get_task("cartpole"), None, perturbation=PandaPerturbation(), episodes=1, seed=0
         )
+
+
+def test_the_perturbed_task_widens_the_start_and_keeps_the_ceiling_and_the_rest():
+    task = get_task("panda-low-ceiling")
+    wide = PandaPerturbation().task(task)
+    torch.testing.assert_close(wide.init_std, 2.0 * task.init_std)
+    assert wide.ceiling == task.ceiling == 0.52 and wide.recipe() == task.recipe()
+    x = task.init_mean.double() + torch.tensor([0.0, -0.3] + [0.0] * 12, dtype=torch.float64)
+    assert wide.violation(x) == task.violation(x) and wide.margin(x) == task.margin(x)
+    assert wide.penalty(x) == task.penalty(x)

@@ -16,6 +16,7 @@ from torchrl_safetraj.tasks.recipe import BASE, PAPER, Recipe
 TASKS: dict[str, str] = {
     "cartpole": "torchrl_safetraj.tasks.cartpole:make_cartpole_task",
     "panda": "torchrl_safetraj.tasks.panda:make_panda_task",
+    "panda-low-ceiling": "torchrl_safetraj.tasks.panda:make_low_ceiling_panda_task",
 }
 
 
@@ -23,7 +24,7 @@ def get_task(name: str, **kwargs) -> Task:
     """Returns the task registered under ``name``, or made by the factory ``name`` names.
 
     Args:
-        name: one of ``"cartpole"``, ``"panda"``, or ``"package.module:factory"``: a function
+        name: one of ``"cartpole"``, ``"panda"``, ``"panda-low-ceiling"``, or ``"package.module:factory"``: a function
             (importable from ``sys.path``, e.g. a module in the working directory) that takes
             the task options as keywords and returns a :class:`Task`
             (docs/tasks.md#writing-a-task).
@@ -40,7 +41,7 @@ def get_task(name: str, **kwargs) -> Task:
         >>> get_task("pendulum")
         Traceback (most recent call last):
         ...
-        ValueError: Unknown task 'pendulum'; valid tasks are: cartpole, panda, or 'package.module:factory' for a task of your own.
+        ValueError: Unknown task 'pendulum'; valid tasks are: cartpole, panda, panda-low-ceiling, or 'package.module:factory' for a task of your own.
     """
     factory = task_factory(name)
     options = inspect.signature(factory).parameters

@@ -31,6 +31,7 @@ simulator state with the :class:`PandaTask` built here, so both sides share one 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -384,6 +385,39 @@ def make_panda_task(
     )
 
 
+#: random episodes before the first fit under the binding ceiling: a random episode there ends
+#: at its first violation, often within 1-4 steps, and one gave a model so unsure that it
+#: rejected every imagined trajectory for updates on end (docs/panda_model.md)
+BINDING_RANDOM_EPISODES = 3
+
+
+def make_low_ceiling_panda_task(*, ceiling: float = BINDING_CEILING, **options) -> PandaTask:
+    """The Panda under the ceiling that binds (:data:`BINDING_CEILING`, task ``"panda-low-ceiling"``):
+    :func:`make_panda_task` with that ceiling, whose default recipe starts with
+    :data:`BINDING_RANDOM_EPISODES` random episodes (the paper recipe keeps its one).
+
+    Args:
+        ceiling: the ceiling's height (m).
+        **options: the other keywords of :func:`make_panda_task`.
+
+    Examples:
+        >>> task = make_low_ceiling_panda_task()
+        >>> task.ceiling, task.recipe()["random_episodes"], task.recipe("paper")["random_episodes"]
+        (0.52, 3, 1)
+    """
+    task = make_panda_task(ceiling=ceiling, **options)
+    default = task.recipe().derive(
+        "default",
+        description="the Panda as tuned here, with more warm-up data under a low ceiling",
+        random_episodes=BINDING_RANDOM_EPISODES,
+        notes={"random_episodes": "a random episode ends at its first violation, often within "
+               "1-4 steps: one gave too few data to learn from (docs/panda_model.md)"},
+    )  # fmt: skip
+    return dataclasses.replace(
+        task, name="panda-low-ceiling", recipes={**task.recipes, "default": default}
+    )
+
+
 __all__ = [
     "ACTION_BOUND",
     "CEILING",
@@ -397,6 +431,7 @@ __all__ = [
     "URDF_PATH",
     "PandaTask",
     "end_effector_position",
+    "make_low_ceiling_panda_task",
     "make_panda_task",
     "panda_action_limits",
     "panda_margin",

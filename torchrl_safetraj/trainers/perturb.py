@@ -24,7 +24,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safetraj.envs.panda import URDF_EFFORT_LIMITS
 from torchrl_safetraj.tasks.base import Task
-from torchrl_safetraj.tasks.panda import NUM_JOINTS, make_panda_task
+from torchrl_safetraj.tasks.panda import NUM_JOINTS, PandaTask
 from torchrl_safetraj.trainers.evaluate import episode_metrics, make_real_env
 
 #: the training robot's controller (``PandaReachEnv``'s defaults).
@@ -91,14 +91,15 @@ class PandaPerturbation:
         return robot
 
     def task(self, task: Task) -> Task:
-        """``task`` with the wider start distribution (everything else unchanged)."""
-        if task.name != "panda":
+        """``task`` with the wider start distribution (everything else unchanged: its ceiling,
+        target, penalty and recipes)."""
+        if not isinstance(task, PandaTask):
             raise ValueError(
                 f"--perturb models the Panda robot (the paper's sim-to-real run); task "
                 f"{task.name!r} has no perturbation model."
             )
-        std = task.init_std.double().numpy() * self.start_spread
-        return make_panda_task(init_q_std=float(std[0]), init_qd_std=float(std[NUM_JOINTS]))
+        std = (task.init_std.double() * self.start_spread).tolist()
+        return dataclasses.replace(task, init_std=torch.tensor(std, dtype=task.init_std.dtype))
 
     def make_env(self, task: Task, robot: dict[str, np.ndarray]) -> EnvBase:
         """The real env of one perturbed robot, ended at the first violation."""
