@@ -25,8 +25,8 @@ from torchrl.envs import TransformedEnv
 
 from torchrl_safetraj import (
     GPDynamics,
-    GPWorldModel,
     PathwiseModelEnv,
+    PathwiseWorldModel,
     PILCOLoss,
     RBFPolicy,
     SafetyRejection,
@@ -41,7 +41,7 @@ def cartpole_loss(policy: RBFPolicy, gp: GPDynamics) -> tuple[PILCOLoss, TensorD
     and ``P`` start states from ``p(x0)``: what one policy step evaluates."""
     task = get_task("cartpole")
     base = PathwiseModelEnv(
-        GPWorldModel(gp, dtype=torch.float32),
+        PathwiseWorldModel(gp, dtype=torch.float32),
         task=task,
         num_paths=NUM_PATHS,
         resample_on_reset=False,

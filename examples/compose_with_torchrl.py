@@ -39,8 +39,8 @@ from torchrl.modules import RandomPolicy
 import torchrl_safetraj.envs  # noqa: F401  (registers SafeCartPole-v0)
 from torchrl_safetraj import (
     GPDynamics,
-    GPWorldModel,
     PathwiseModelEnv,
+    PathwiseWorldModel,
     PILCOLoss,
     RBFPolicy,
     SafetyRejection,
@@ -101,7 +101,7 @@ def main(cfg: Config) -> list[float]:
 
     model_env = TransformedEnv(
         PathwiseModelEnv(
-            GPWorldModel(gp),
+            PathwiseWorldModel(gp),
             task=task,
             num_paths=cfg.num_paths,
             resample_on_reset=not cfg.fixed_samples,

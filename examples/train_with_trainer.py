@@ -44,7 +44,6 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
 from torchrl_safetraj import (
     EnsembleDynamics,
     GPDynamics,
-    GPWorldModel,
     PathwiseModelEnv,
     PathwiseWorldModel,
     PILCOLoss,
@@ -98,7 +97,6 @@ def main(cfg: Config) -> list[dict]:
     """Runs the loop; returns the metrics row of every real episode (``EpisodeLog``'s)."""
     if cfg.world_model not in ("gp", "ensemble"):
         raise ValueError(f"world_model must be 'gp' or 'ensemble', got {cfg.world_model!r}.")
-    torch.set_flush_denormal(True)  # far-apart kernel rows are subnormal: much slower GP fits
     torch.manual_seed(cfg.seed)
     task = get_task("cartpole")
     dtype = torch.float32  # of the paths, the imagined env and the policy
@@ -112,7 +110,9 @@ def main(cfg: Config) -> list[dict]:
         world_model = PathwiseWorldModel(model, dtype=dtype)
     else:
         model = GPDynamics(task.obs_dim, task.action_dim, max_iter=cfg.gp_max_iter)
-        world_model = GPWorldModel(model, num_features=cfg.num_features, dtype=dtype)
+        world_model = PathwiseWorldModel(
+            model, sample_kwargs={"num_features": cfg.num_features}, dtype=dtype
+        )
     # not fitted yet: the env draws its paths at ModelRefit's first fit
     model_env = TransformedEnv(
         PathwiseModelEnv(world_model, task=task, num_paths=cfg.num_paths, dtype=dtype),

@@ -74,7 +74,7 @@ import torchrl_safetraj.envs, torchrl_safetraj.models, torchrl_safetraj.modules
 import torchrl_safetraj.objectives, torchrl_safetraj.safety, torchrl_safetraj.tasks
 import torchrl_safetraj.transforms
 from torchrl_safetraj import (
-    GPDynamics, GPWorldModel, PathwiseModelEnv, PILCOLoss, RBFPolicy, SafetyRejection,
+    GPDynamics, PathwiseModelEnv, PathwiseWorldModel, PILCOLoss, RBFPolicy, SafetyRejection,
 )
 from torchrl_safetraj.safety import SafetyCertificate
 from torchrl_safetraj.tasks import get_task
@@ -96,7 +96,8 @@ data = TensorDict(
 )
 gp = GPDynamics(task.obs_dim, task.action_dim).fit(data)
 model_env = TransformedEnv(
-    PathwiseModelEnv(GPWorldModel(gp), task=task, num_paths=8), SafetyRejection(task.violation)
+    PathwiseModelEnv(PathwiseWorldModel(gp), task=task, num_paths=8),
+    SafetyRejection(task.violation),
 )
 policy = RBFPolicy.for_task(task, num_centers=5, init_weight_std=0.3, init_lengthscale=1.0)
 policy = policy.to(gp.dtype)

@@ -12,9 +12,9 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl_safetraj import (
     FusedRollout,
     GPDynamics,
-    GPWorldModel,
     GradientDecay,
     PathwiseModelEnv,
+    PathwiseWorldModel,
     PILCOLoss,
     RBFPolicy,
     SafetyRejection,
@@ -46,7 +46,7 @@ def make_stack(task_name, *, decay=None, pool=None, dtype=torch.float64):
     task = get_task(task_name)
     gp, dtype = fitted_gp(task, dtype=dtype)
     base = PathwiseModelEnv(
-        GPWorldModel(gp, num_features=32, dtype=dtype),
+        PathwiseWorldModel(gp, sample_kwargs={"num_features": 32}, dtype=dtype),
         task=task,
         num_paths=P,
         pool_size=pool,
@@ -103,7 +103,7 @@ def test_the_rollout_is_torchrls_key_for_key_and_value_for_value(task_name, deca
 def test_a_start_that_violates_stays_violated(box_task, make_linear_gp):
     gp = make_linear_gp([torch.zeros(2, 2, dtype=torch.float64)])
     env = TransformedEnv(
-        PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2),
+        PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2),
         SafetyRejection(box_task.violation),
     )
     actor = TensorDictModule(
@@ -152,7 +152,7 @@ def test_the_redraws_of_rejection_are_the_torchrl_rollouts(box_task, make_linear
     for rollout in ("fused", "env"):
         gp = make_linear_gp([far, still])
         env = TransformedEnv(
-            PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=3),
+            PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=3),
             SafetyRejection(box_task.violation),
         )
         torch.manual_seed(0)
@@ -167,7 +167,7 @@ def test_the_redraws_of_rejection_are_the_torchrl_rollouts(box_task, make_linear
 def test_an_actor_reading_the_path_id_is_called_on_a_tensordict(box_task, make_linear_gp):
     gp = make_linear_gp([torch.zeros(3, 2, dtype=torch.float64)])
     env = TransformedEnv(
-        PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=3),
+        PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=3),
         SafetyRejection(box_task.violation),
     )
     actor = TensorDictModule(
@@ -184,7 +184,7 @@ def test_an_actor_reading_the_path_id_is_called_on_a_tensordict(box_task, make_l
 def test_a_stack_it_cannot_run_is_named_and_auto_falls_back(box_task, make_linear_gp):
     gp = make_linear_gp([torch.zeros(3, 2, dtype=torch.float64)])
     env = TransformedEnv(
-        PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=3),
+        PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=3),
         Compose(SafetyRejection(box_task.violation), StepCounter()),
     )
     actor = TensorDictModule(

@@ -10,7 +10,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
 P = 3
@@ -22,7 +22,7 @@ OFFSETS = [
 
 @pytest.fixture
 def env(make_linear_gp, box_task):
-    return PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
+    return PathwiseModelEnv(PathwiseWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
 
 
 def constant_policy(value: float, env: PathwiseModelEnv) -> TensorDictModule:
@@ -71,7 +71,7 @@ def test_task_reward_and_penalty_are_written_apart_and_reward_follows_include_pe
     rollouts = {}
     for include in (False, True):
         env = PathwiseModelEnv(
-            GPWorldModel(make_linear_gp(OFFSETS)),
+            PathwiseWorldModel(make_linear_gp(OFFSETS)),
             task=box_task,
             num_paths=P,
             include_penalty=include,
@@ -115,7 +115,7 @@ def test_bad_reward_width_raises(env, width):
 
 
 def test_reset_draws_initial_states_and_fresh_paths(env, make_linear_gp, box_task):
-    gp = env.world_model.gp
+    gp = env.world_model.model
     draws = gp.draws
     td = env.reset()
     assert gp.draws == draws + 1
@@ -135,7 +135,9 @@ def test_transformed_reset_keeps_callers_start_states(env, box_task):
 
 def test_fixed_paths_when_not_resampling(make_linear_gp, box_task):
     gp = make_linear_gp(OFFSETS)
-    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P, resample_on_reset=False)
+    env = PathwiseModelEnv(
+        PathwiseWorldModel(gp), task=box_task, num_paths=P, resample_on_reset=False
+    )
     assert gp.draws == 0  # lazily: nothing is drawn in the constructor
     env.reset()
     env.reset()
@@ -147,7 +149,7 @@ def test_fixed_paths_when_not_resampling(make_linear_gp, box_task):
 
 def test_paths_are_drawn_at_the_first_reset_once(make_linear_gp, box_task):
     gp = make_linear_gp(OFFSETS)
-    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    env = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=P)
     assert gp.draws == 0 and env.world_model.paths is None
     env.reset()
     assert gp.draws == 1  # the lazy draw and resample_on_reset are one draw
@@ -157,7 +159,7 @@ def test_paths_are_drawn_at_the_first_reset_once(make_linear_gp, box_task):
 
 def test_a_step_before_any_reset_draws_the_paths(make_linear_gp, box_task):
     gp = make_linear_gp(OFFSETS)
-    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    env = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=P)
     td = TensorDict(
         observation=torch.zeros(P, 2, dtype=torch.float64),
         path_id=torch.arange(P),
@@ -173,7 +175,7 @@ def test_built_around_an_unfitted_model(box_task):
     from torchrl_safetraj.models.gp import GPDynamics
 
     gp = GPDynamics(2, 1)  # not fitted: the constructor must not draw
-    env = PathwiseModelEnv(GPWorldModel(gp, dtype=torch.float32), task=box_task, num_paths=P)
+    env = PathwiseModelEnv(PathwiseWorldModel(gp, dtype=torch.float32), task=box_task, num_paths=P)
     assert env.dtype == torch.float32 and env.world_model.paths is None
     with pytest.raises(RuntimeError, match=r"GPDynamics is not fitted yet"):
         env.reset()  # the first draw, at the first reset
@@ -185,7 +187,7 @@ def test_pool_resets_pick_distinct_functions_without_redrawing(make_linear_gp, b
     offsets[:, 0] = 0.01 * torch.arange(Q, dtype=torch.float64)  # path q drifts x by q/100
     gp = make_linear_gp([offsets], dynamics=False)
     env = PathwiseModelEnv(
-        GPWorldModel(gp), task=box_task, num_paths=P, pool_size=Q, resample_on_reset=False
+        PathwiseWorldModel(gp), task=box_task, num_paths=P, pool_size=Q, resample_on_reset=False
     )
     assert gp.draws == 0 and env.state_spec["path_id"].space.n == Q
     seen = set()
@@ -205,16 +207,16 @@ def test_pool_resets_pick_distinct_functions_without_redrawing(make_linear_gp, b
 def test_pool_smaller_than_batch_raises(make_linear_gp, box_task):
     with pytest.raises(ValueError, match=r"pool_size must be an int >= num_paths \(3\), got 2"):
         PathwiseModelEnv(
-            GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P, pool_size=2
+            PathwiseWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P, pool_size=2
         )
 
 
 def test_partial_reset_keeps_paths(env):
     td = env.reset()
-    draws = env.world_model.gp.draws
+    draws = env.world_model.model.draws
     td["_reset"] = torch.tensor([[True], [False], [False]])
     env.reset(td)
-    assert env.world_model.gp.draws == draws
+    assert env.world_model.model.draws == draws
 
 
 def test_bad_start_shape_raises(env):
@@ -230,7 +232,7 @@ def test_model_of_another_task_raises_at_the_first_reset(box_task):
 
     # a TEST MOCK fitted on a 4-D task: its paths cannot take the box task's 2-D states
     gp = LinearGP(torch.eye(4).double(), torch.ones(4, 1).double(), [torch.zeros(P, 4).double()])
-    env = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=P)
+    env = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=P)
     with pytest.raises(
         ValueError,
         match=r"failed on one row of the task's shapes \('observation' \(1, 2\), 'action' "
@@ -295,7 +297,7 @@ def test_world_model_keys_and_dtype_are_checked_at_construction(box_task):
 
 def test_bad_num_paths_raises(make_linear_gp, box_task):
     with pytest.raises(ValueError, match="num_paths must be a positive int, got 0"):
-        PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=0)
+        PathwiseModelEnv(PathwiseWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=0)
 
 
 # -- against the real GP ------------------------------------------------------------
@@ -317,7 +319,7 @@ def real_gp():
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_real_gp_specs_and_dtype(real_gp, box_task, dtype):
-    env = PathwiseModelEnv(GPWorldModel(real_gp, dtype=dtype), task=box_task, num_paths=5)
+    env = PathwiseModelEnv(PathwiseWorldModel(real_gp, dtype=dtype), task=box_task, num_paths=5)
     tenv = TransformedEnv(env, SafetyRejection(box_task.violation))
     check_env_specs(env)
     check_env_specs(tenv)
@@ -327,7 +329,7 @@ def test_real_gp_specs_and_dtype(real_gp, box_task, dtype):
 
 
 def test_real_gp_rows_follow_their_path_for_the_whole_rollout(real_gp, box_task):
-    env = PathwiseModelEnv(GPWorldModel(real_gp), task=box_task, num_paths=6)
+    env = PathwiseModelEnv(PathwiseWorldModel(real_gp), task=box_task, num_paths=6)
     traj = env.rollout(15)  # random actions
     torch.testing.assert_close(traj["next", "observation"][:, :-1], traj["observation"][:, 1:])
     # re-evaluating each recorded step on path path_id reproduces the next state exactly
@@ -341,7 +343,7 @@ def test_real_gp_rows_follow_their_path_for_the_whole_rollout(real_gp, box_task)
 
 
 def test_real_gp_paths_differ_from_the_same_start(real_gp, box_task):
-    env = PathwiseModelEnv(GPWorldModel(real_gp), task=box_task, num_paths=6)
+    env = PathwiseModelEnv(PathwiseWorldModel(real_gp), task=box_task, num_paths=6)
     x0 = torch.tensor([[0.1, 0.2]], dtype=torch.float64).expand(6, 2).clone()
     start = env.reset(TensorDict(observation=x0, batch_size=[6]))
     traj = env.rollout(10, constant_policy(0.5, env), auto_reset=False, tensordict=start)

@@ -115,16 +115,15 @@ def test_state_dict_round_trip(linear_gp, test_inputs):
     )
 
 
-def test_states_saved_before_the_option_load_as_zero_mean(exact_gp, test_inputs):
-    obs, act = test_inputs
+def test_states_without_the_mean_buffers_are_refused(exact_gp):
+    """States of another version (no prior-mean buffers) raise, not load as zero mean."""
     state = {k: v for k, v in exact_gp.state_dict().items() if not k.startswith("mean_")}
-    target = GPDynamics(2, 1)
-    target.load_state_dict(state)  # strict: the missing keys are filled with zeros
-    assert torch.equal(target.predict(obs, act)[0], exact_gp.predict(obs, act)[0])
+    with pytest.raises(RuntimeError, match=r"Missing key\(s\).*mean_weight"):
+        GPDynamics(2, 1).load_state_dict(state)
     paths = exact_gp.sample_paths(2)
     old = {k: v for k, v in paths.state_dict().items() if k != "mean_weight_t"}
-    paths.load_state_dict(old)
-    assert not paths.mean_weight_t.any()
+    with pytest.raises(RuntimeError, match=r"Missing key\(s\).*mean_weight_t"):
+        paths.load_state_dict(old)
 
 
 def test_bad_option_values_are_refused():

@@ -1,4 +1,4 @@
-"""GPWorldModel on the real fitted GP (``exact_gp`` of tests/models/conftest.py)."""
+"""PathwiseWorldModel on the real fitted GP (``exact_gp`` of tests/models/conftest.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 
 F64 = torch.float64
 
@@ -20,7 +20,7 @@ def batch(shape, *, seed: int = 0, path_ids=None) -> TensorDict:
 
 
 def test_sample_mode_adds_each_rows_path_delta(exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4)
+    wm = PathwiseWorldModel(exact_gp, num_paths=4)
     td = batch((3, 4))  # any batch shape; rows (i, j) follow path j
     out = wm(td.clone())["next", "observation"]
     delta = wm.paths(
@@ -31,7 +31,7 @@ def test_sample_mode_adds_each_rows_path_delta(exact_gp):
 
 
 def test_a_sample_is_bound_to_its_id_not_the_row(exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4)
+    wm = PathwiseWorldModel(exact_gp, num_paths=4)
     td = batch((4,))
     out = wm(td.clone())["next", "observation"]
     perm = torch.tensor([2, 0, 3, 1])
@@ -46,7 +46,7 @@ def test_a_sample_is_bound_to_its_id_not_the_row(exact_gp):
 
 
 def test_resample_draws_new_functions(exact_gp):
-    wm = GPWorldModel(exact_gp)
+    wm = PathwiseWorldModel(exact_gp)
     assert wm.num_paths is None
     wm.resample(4)
     first = wm(batch((4,)))["next", "observation"]
@@ -59,7 +59,7 @@ def test_resample_draws_new_functions(exact_gp):
 
 
 def test_mean_mode_is_the_posterior_mean(exact_gp):
-    wm = GPWorldModel(exact_gp, mode="mean")
+    wm = PathwiseWorldModel(exact_gp, mode="mean")
     td = batch((2, 4))
     mean, _ = exact_gp.predict(td["observation"], td["action"])
     torch.testing.assert_close(wm(td.clone())["next", "observation"], td["observation"] + mean)
@@ -67,7 +67,7 @@ def test_mean_mode_is_the_posterior_mean(exact_gp):
 
 @pytest.mark.parametrize("mode", ["sample", "mean"])
 def test_pipeline_dtype(mode, exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4, mode=mode, dtype=torch.float32)
+    wm = PathwiseWorldModel(exact_gp, num_paths=4, mode=mode, dtype=torch.float32)
     td = batch((4,)).apply(lambda x: x.float() if x.is_floating_point() else x)
     assert wm.dtype == torch.float32
     assert wm(td)["next", "observation"].dtype == torch.float32
@@ -75,7 +75,7 @@ def test_pipeline_dtype(mode, exact_gp):
 
 @pytest.mark.parametrize("mode", ["sample", "mean"])
 def test_differentiable_in_observation_and_action(mode, exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4, mode=mode)
+    wm = PathwiseWorldModel(exact_gp, num_paths=4, mode=mode)
     td = batch((4,))
 
     def step(obs, act):
@@ -89,15 +89,17 @@ def test_differentiable_in_observation_and_action(mode, exact_gp):
 
 
 def test_custom_keys(exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4, in_keys=["x", "u", "i"], out_keys=[("next", "x")])
+    wm = PathwiseWorldModel(
+        exact_gp, num_paths=4, in_keys=["x", "u", "i"], out_keys=[("next", "x")]
+    )
     td = batch((4,))
     td = TensorDict(x=td["observation"], u=td["action"], i=td["path_id"], batch_size=[4])
     assert wm(td)["next", "x"].shape == (4, 2)
 
 
 def test_state_dict_holds_the_draw(exact_gp):
-    wm = GPWorldModel(exact_gp, num_paths=4)
-    other = GPWorldModel(exact_gp, num_paths=4)
+    wm = PathwiseWorldModel(exact_gp, num_paths=4)
+    other = PathwiseWorldModel(exact_gp, num_paths=4)
     other.load_state_dict(wm.state_dict())
     torch.testing.assert_close(
         other(batch((4,)))["next", "observation"], wm(batch((4,)))["next", "observation"]
@@ -106,13 +108,13 @@ def test_state_dict_holds_the_draw(exact_gp):
 
 def test_errors(exact_gp):
     with pytest.raises(ValueError, match=r"mode must be one of \('sample', 'mean'\), got 'avg'"):
-        GPWorldModel(exact_gp, mode="avg")
+        PathwiseWorldModel(exact_gp, mode="avg")
     with pytest.raises(ValueError, match="num_paths must be a positive int, got 0"):
-        GPWorldModel(exact_gp, num_paths=0)
+        PathwiseWorldModel(exact_gp, num_paths=0)
     with pytest.raises(ValueError, match=r"in_keys must be \[observation, action, path_id\]"):
-        GPWorldModel(exact_gp, in_keys=["observation", "action"])
+        PathwiseWorldModel(exact_gp, in_keys=["observation", "action"])
     with pytest.raises(RuntimeError, match=r"call resample\(num_paths\)"):
-        GPWorldModel(exact_gp)(batch((4,)))
+        PathwiseWorldModel(exact_gp)(batch((4,)))
 
 
 # -- PathwiseWorldModel: any DynamicsModel ------------------------------------------------
@@ -153,11 +155,11 @@ def test_pathwise_world_model_wraps_any_dynamics_model():
     torch.testing.assert_close(wm(td.clone())["next", "observation"], 3 * td["observation"])
 
 
-def test_gp_world_model_is_a_pathwise_world_model_of_the_gp(exact_gp):
-    wm = GPWorldModel(exact_gp, num_features=16, shared_basis=True)
-    assert isinstance(wm, PathwiseWorldModel) and wm.gp is wm.model is exact_gp
-    assert wm.sample_kwargs == {"shared_basis": True, "num_features": 16}
-    assert wm.resample(3).num_paths == 3
+def test_sample_kwargs_reach_the_gps_sampler(exact_gp):
+    wm = PathwiseWorldModel(exact_gp, sample_kwargs={"num_features": 16, "shared_basis": True})
+    assert wm.model is exact_gp and wm.sample_kwargs == {"num_features": 16, "shared_basis": True}
+    paths = wm.resample(3)
+    assert paths.num_paths == 3 and paths.shared_basis and paths.num_features == 16
 
 
 def test_pathwise_world_model_refuses_a_model_without_the_interface():

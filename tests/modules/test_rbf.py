@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
+from torchrl_safetraj.models._kernel import rbf
 from torchrl_safetraj.modules.rbf import RBFPolicy, saturate
 from torchrl_safetraj.tasks import get_task
 
@@ -53,6 +54,23 @@ def test_matches_loop_reference_with_features():
     assert policy.centers.shape == (2, 5, 4)
     obs = torch.randn(4, 3, dtype=F64)
     torch.testing.assert_close(policy(obs), reference(policy, obs))
+
+
+@pytest.mark.parametrize(("dtype", "tol"), [(F64, 1e-12), (torch.float32, 1e-5)])
+def test_the_two_gemm_kernels_match_the_reference_kernel(dtype, tol):
+    """``RBFPolicy.kernels`` (the fused form) against ``models._kernel.rbf``, values and the
+    gradients in the features, the centres and the length-scales."""
+    policy = make_policy().to(dtype)
+    phi = torch.randn(6, 3, dtype=dtype, requires_grad=True)
+    lengthscale = policy.lengthscale.unsqueeze(-2)  # (U, 1, F)
+    ours = policy.kernels(phi)  # (B, U, N_c)
+    theirs = rbf(phi / lengthscale, policy.centers / lengthscale, 1.0).transpose(0, 1)
+    torch.testing.assert_close(ours, theirs, rtol=tol, atol=tol)
+    cotangent = torch.randn_like(ours)
+    wrt = (phi, policy.centers, policy.raw_lengthscale)
+    grads = torch.autograd.grad((ours * cotangent).sum(), wrt)
+    for g, h in zip(grads, torch.autograd.grad((theirs * cotangent).sum(), wrt), strict=True):
+        torch.testing.assert_close(g, h, rtol=10 * tol, atol=10 * tol)
 
 
 def test_float32_actions_match_float64_over_a_swing_up_and_a_kernel_never_exceeds_one():

@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.transforms.safety import SafetyRejection
@@ -42,7 +42,9 @@ def make_actor(seed: int = 0) -> TensorDictModule:
 
 
 def make_env(gp, task, *, flag=True, **kwargs):
-    env = PathwiseModelEnv(GPWorldModel(gp), task=task, num_paths=gp.offsets[0].shape[0], **kwargs)
+    env = PathwiseModelEnv(
+        PathwiseWorldModel(gp), task=task, num_paths=gp.offsets[0].shape[0], **kwargs
+    )
     return TransformedEnv(env, SafetyRejection(task.violation)) if flag else env
 
 
@@ -230,7 +232,7 @@ def test_all_rejected_with_a_pool_retries_other_functions_without_redrawing(
     gp = make_linear_gp([pool])
     env = TransformedEnv(
         PathwiseModelEnv(
-            GPWorldModel(gp), task=box_task, num_paths=1, pool_size=4, resample_on_reset=False
+            PathwiseWorldModel(gp), task=box_task, num_paths=1, pool_size=4, resample_on_reset=False
         ),
         SafetyRejection(box_task.violation),
     )
@@ -245,7 +247,7 @@ def test_all_rejected_with_a_pool_retries_other_functions_without_redrawing(
 
 def test_set_keys_renames_the_violated_flag(make_linear_gp, box_task):
     gp = make_linear_gp([drift(0.0, 0.15)], dynamics=False)
-    base = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+    base = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2)
     env = TransformedEnv(
         base, SafetyRejection(box_task.violation, out_keys=["violation", "unsafe", "cost"])
     )
@@ -265,7 +267,7 @@ def test_rejection_without_safety_transform_raises(make_linear_gp, box_task):
 
 def test_terminating_transform_is_refused(make_linear_gp, box_task):
     gp = make_linear_gp([drift(0.0, 0.0)])
-    base = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+    base = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2)
     env = TransformedEnv(base, SafetyRejection(box_task.violation, terminate=True))
     with pytest.raises(ValueError, match="terminate=True"):
         PILCOLoss(make_actor(), env, horizon=3)

@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 from tests.conftest import LinearGP
 from tests.trainers.test_metrics import loss_out
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.modules.feedback import lqr_gain
 from torchrl_safetraj.tasks import get_task
@@ -211,7 +211,7 @@ def test_lr_schedule_reaches_the_factor_after_k_steps_and_restarts():
 
 def _model_env(make_linear_gp, box_task) -> PathwiseModelEnv:
     gp = make_linear_gp([torch.zeros(2, 2, dtype=torch.float64)])
-    return PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+    return PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2)
 
 
 def test_reward_width_narrows_linearly_to_the_tasks_and_resets(make_linear_gp, box_task):

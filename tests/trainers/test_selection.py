@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.trainers.hooks import ModelRefit, RunState
 from torchrl_safetraj.trainers.metrics import UpdateStats
@@ -41,7 +41,7 @@ def _setup(make_linear_gp, box_task, drifts, *, min_kept_fraction=0.0, interval=
     offsets[:, 0] = torch.tensor(drifts, dtype=F64)
     gp = make_linear_gp([offsets])
     base = PathwiseModelEnv(
-        GPWorldModel(gp), task=box_task, num_paths=len(drifts), resample_on_reset=False
+        PathwiseWorldModel(gp), task=box_task, num_paths=len(drifts), resample_on_reset=False
     )
     env = TransformedEnv(base, SafetyRejection(box_task.violation))
     policy = ConstantForce()

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 from tests.conftest import double_integrator
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.transforms import GradientDecay, SafetyRejection
 
 P, T = 2, 6
@@ -20,7 +20,7 @@ OFFSETS = [torch.tensor([[0.01, 0.0], [-0.02, 0.0]], dtype=torch.float64)]
 def open_loop_rollout(make_linear_gp, box_task, decay: float | None):
     """The last step's ``(observation, task_reward)`` of a ``T``-step rollout of the leaf
     actions ``(T, P, 1)``, and those actions."""
-    base = PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
+    base = PathwiseModelEnv(PathwiseWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
     transforms = [SafetyRejection(box_task.violation)]
     if decay is not None:
         transforms.append(GradientDecay(decay))
@@ -62,7 +62,7 @@ def test_gradient_through_k_steps_is_scaled_by_decay_to_the_k(make_linear_gp, bo
 
 
 def test_specs_are_those_of_the_env(make_linear_gp, box_task):
-    base = PathwiseModelEnv(GPWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
+    base = PathwiseModelEnv(PathwiseWorldModel(make_linear_gp(OFFSETS)), task=box_task, num_paths=P)
     check_env_specs(TransformedEnv(base, GradientDecay(0.8)))
 
 

@@ -13,7 +13,7 @@ from torchrl.envs.utils import check_env_specs
 
 import torchrl_safetraj.envs  # noqa: F401  (registers SafeCartPole-v0)
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.world_model import GPWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
@@ -28,7 +28,7 @@ def fast_cart(obs: torch.Tensor) -> torch.Tensor:
 @pytest.fixture
 def model_env(make_linear_gp, box_task):
     gp = make_linear_gp([torch.zeros(2, 2, dtype=F64)])
-    base = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+    base = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2)
     return TransformedEnv(base, SafetyRejection(box_task.violation))
 
 
@@ -111,7 +111,7 @@ def test_reset_flags_a_violating_start(model_env):
 
 def test_bad_constraint_output_raises(make_linear_gp, box_task):
     gp = make_linear_gp([torch.zeros(2, 2, dtype=F64)])
-    base = PathwiseModelEnv(GPWorldModel(gp), task=box_task, num_paths=2)
+    base = PathwiseModelEnv(PathwiseWorldModel(gp), task=box_task, num_paths=2)
     env = TransformedEnv(base, SafetyRejection(lambda obs: obs[..., :1]))
     with pytest.raises(ValueError, match=r"bool tensor of shape \(2, 1\).*got torch.float64"):
         env.reset()

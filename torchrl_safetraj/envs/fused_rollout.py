@@ -88,7 +88,8 @@ class FusedRollout:
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_safetraj import GPWorldModel, PathwiseModelEnv, RBFPolicy, SafetyRejection
+        >>> from torchrl_safetraj import PathwiseModelEnv, PathwiseWorldModel, RBFPolicy
+        >>> from torchrl_safetraj import SafetyRejection
         >>> from torchrl_safetraj.models import GPDynamics
         >>> from torchrl_safetraj.tasks import get_task
         >>> task = get_task("cartpole")
@@ -99,7 +100,9 @@ class FusedRollout:
         >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.01 * act
         >>> gp = GPDynamics(4, 1).fit(data)
         >>> env = TransformedEnv(
-        ...     PathwiseModelEnv(GPWorldModel(gp), task=task, num_paths=8, resample_on_reset=False),
+        ...     PathwiseModelEnv(
+        ...         PathwiseWorldModel(gp), task=task, num_paths=8, resample_on_reset=False
+        ...     ),
         ...     SafetyRejection(task.violation),
         ... )
         >>> policy = RBFPolicy.for_task(task, num_centers=10, init_weight_std=1.0).double()

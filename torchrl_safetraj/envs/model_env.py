@@ -90,7 +90,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_safetraj.models import GPDynamics, GPWorldModel
+        >>> from torchrl_safetraj.models import GPDynamics, PathwiseWorldModel
         >>> from torchrl_safetraj.tasks import get_task
         >>> _ = torch.manual_seed(0)
         >>> obs = 0.1 * torch.randn(40, 4, dtype=torch.float64)
@@ -99,7 +99,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
         >>> noise = 0.01 * torch.randn(40, 4, dtype=torch.float64)
         >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.01 * act + noise
         >>> gp = GPDynamics(4, 1).fit(data)
-        >>> env = PathwiseModelEnv(GPWorldModel(gp), task=get_task("cartpole"), num_paths=8)
+        >>> env = PathwiseModelEnv(PathwiseWorldModel(gp), task=get_task("cartpole"), num_paths=8)
         >>> traj = env.rollout(5)  # random forces
         >>> traj.batch_size, traj["next", "reward"].dtype
         (torch.Size([8, 5]), torch.float64)

@@ -6,7 +6,7 @@ from torchrl_safetraj.models.ensemble import EnsembleDynamics, EnsembleSamplePat
 from torchrl_safetraj.models.gp import GPDynamics
 from torchrl_safetraj.models.pathwise import GPSamplePaths
 from torchrl_safetraj.models.reference import MarginalSampler, SequentialConditioningSampler
-from torchrl_safetraj.models.world_model import GPWorldModel, PathwiseWorldModel
+from torchrl_safetraj.models.world_model import PathwiseWorldModel
 
 __all__ = [
     "DynamicsModel",
@@ -14,7 +14,6 @@ __all__ = [
     "EnsembleSamplePaths",
     "GPDynamics",
     "GPSamplePaths",
-    "GPWorldModel",
     "MarginalSampler",
     "PathwiseWorldModel",
     "SamplePaths",

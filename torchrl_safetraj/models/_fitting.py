@@ -16,9 +16,9 @@ collapsed bound ``log N(y | 0, Q + s^2 I)`` :func:`sparse_objective` (autograd),
 
 The hyper-parameters travel as one raw tensor ``(D, E + 2)``: ``E`` raw length-scales, the raw
 signal variance and the raw noise variance, mapped to their values by gpytorch's softplus
-constraints (so the fitted modules' state dicts are gpytorch's). The kernel's exponent is
-clamped at ``-600`` (``exp(-600) ~ 1e-261``): far-apart inputs then never produce subnormal
-floats, which made fits about 20x slower on these CPUs.
+constraints (so the fitted modules' state dicts are gpytorch's). The kernel is
+:func:`._kernel.correlation` times the signal variance, with its exponent clamped at ``-600`` (``exp(-600) ~ 1e-261``): far-apart
+inputs then never produce subnormal floats, which made fits about 20x slower on these CPUs.
 
 A fit from scratch first optimises on a random subset of at most ``subset_size`` points, an
 evaluation ``(N / subset_size)^3`` times cheaper, then refines on all the data from there; a
@@ -34,12 +34,9 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
+from torchrl_safetraj.models._kernel import correlation
+
 _MIN_EXPONENT = -600.0
-
-
-def _squared_distance(a: Tensor) -> Tensor:
-    a2 = a.pow(2).sum(-1)
-    return (a2.unsqueeze(-1) + a2.unsqueeze(-2) - 2.0 * a @ a.transpose(-1, -2)).clamp_min_(0.0)
 
 
 def _values(raw: Tensor, lengthscale_floor: float, noise_floor: float):
@@ -72,7 +69,7 @@ def exact_objective(
     def objective(raw: Tensor) -> tuple[Tensor, Tensor]:
         lengthscale, outputscale, noise = _values(raw, lengthscale_floor, noise_floor)
         a = x / lengthscale.unsqueeze(1)  # (D, N, E)
-        corr = _squared_distance(a).mul_(-0.5).clamp_min_(_MIN_EXPONENT).exp_()  # R
+        corr = correlation(a, a, min_exponent=_MIN_EXPONENT)  # R
         gram = corr * outputscale[:, None, None]
         gram.diagonal(dim1=-2, dim2=-1).add_(noise.unsqueeze(-1))
         chol, info = torch.linalg.cholesky_ex(gram)
@@ -123,10 +120,11 @@ def sparse_objective(
             scale = lengthscale.unsqueeze(1)
             a, z = x / scale, inducing / scale
             eye = torch.eye(z.shape[-2], dtype=x.dtype, device=x.device)
-            k_zz = _cross(z, z) * outputscale[:, None, None] + jitter * eye
+            k_zz = correlation(z, z, min_exponent=_MIN_EXPONENT) * outputscale[:, None, None]
+            k_zz = k_zz + jitter * eye
             chol_zz, info_zz = torch.linalg.cholesky_ex(k_zz)
             noise_std = noise.sqrt()[:, None, None]
-            k_zx = _cross(z, a) * outputscale[:, None, None]
+            k_zx = correlation(z, a, min_exponent=_MIN_EXPONENT) * outputscale[:, None, None]
             proj = torch.linalg.solve_triangular(chol_zz, k_zx, upper=False) / noise_std
             chol_b, info_b = torch.linalg.cholesky_ex(eye + proj @ proj.transpose(-1, -2))
             if bool(info_zz.any() or info_b.any()):
@@ -144,13 +142,6 @@ def sparse_objective(
         return loss.detach(), grad_raw, grad_inducing
 
     return objective
-
-
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    """``exp(-|a - b|^2 / 2)`` on pre-scaled inputs, ``(D, n, m)`` (differentiable)."""
-    a2, b2 = a.pow(2).sum(-1).unsqueeze(-1), b.pow(2).sum(-1).unsqueeze(-2)
-    sq = (a2 + b2 - 2.0 * a @ b.transpose(-1, -2)).clamp_min(0.0)
-    return torch.exp((-0.5 * sq).clamp_min(_MIN_EXPONENT))
 
 
 def minimise(

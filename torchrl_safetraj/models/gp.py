@@ -587,8 +587,6 @@ class GPDynamics(nn.Module):
             key = prefix + name
             if key in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[key], dtype=self.dtype))
-        for name in ("mean_weight", "mean_bias"):  # states saved before the mean option: zero
-            state_dict.setdefault(prefix + name, torch.zeros_like(getattr(self, name)))
 
     def extra_repr(self) -> str:
         kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"

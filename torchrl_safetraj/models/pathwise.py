@@ -202,7 +202,6 @@ class GPSamplePaths(nn.Module):
             ("mean_weight_t", mean_weight.T),
         ):
             self.register_buffer(name, value.contiguous())
-        self._register_load_state_dict_pre_hook(_zero_mean_weight, with_module=True)
         dim, num_support = support.shape[-1], support.shape[-2]
         per_row = self.obs_dim * (self.num_features * (dim + 4) + 2 * num_support)
         self.rows_per_chunk = max(1, _EVAL_CHUNK // per_row)
@@ -374,11 +373,6 @@ class BoundPaths:
         jac_a.addcmul_(a_one[..., :dim], update.unsqueeze(-1), value=-1.0)
         jac_a = jac_a.mul_(paths.input_scale[..., :dim]).permute(1, 2, 0)  # (B, E, D)
         return delta, jac_a.sub_(minus_prior).add_(paths.mean_weight_t)
-
-
-def _zero_mean_weight(module: GPSamplePaths, state_dict, prefix, *args) -> None:
-    """Draws saved before the linear prior mean had no ``mean_weight_t``: theirs is zero."""
-    state_dict.setdefault(prefix + "mean_weight_t", torch.zeros_like(module.mean_weight_t))
 
 
 def path_memory(

@@ -13,8 +13,10 @@ horizon, so a rollout keeps the time correlations of Eq. 7 and rows can be sub-b
 reordered freely (the sample is bound to the id, never to the row position).
 
 :class:`PathwiseWorldModel` wraps any :class:`~torchrl_safetraj.models.base.DynamicsModel`
-(the GP, the ensemble, a user's model); :class:`GPWorldModel` is the same with the GP's
-sampler options as keyword arguments.
+(the GP, the ensemble, a user's model); a model's sampler options (the GP's ``num_features``
+and ``shared_basis``) are its ``sample_kwargs``. It is not TorchRL's moment-matching
+``torchrl.modules.models.GPWorldModel`` (which propagates Gaussian beliefs): this one
+propagates function samples.
 
 Reward is *not* part of this module: :class:`~torchrl_safetraj.envs.model_env.PathwiseModelEnv`
 computes it from the task on the next state, so the same world model serves the penalised
@@ -56,7 +58,9 @@ class PathwiseWorldModel(TensorDictModuleBase):
             debugging and evaluation; ``path_id`` is read but ignored).
         dtype: the pipeline dtype (default: the model's). Paths are drawn in it, and in
             ``"mean"`` mode the model's mean is cast to it.
-        sample_kwargs: extra keyword arguments for ``model.sample_paths``.
+        sample_kwargs: extra keyword arguments for ``model.sample_paths``, e.g.
+            ``{"num_features": 512, "shared_basis": True}`` for
+            :meth:`GPDynamics.sample_paths <torchrl_safetraj.models.gp.GPDynamics.sample_paths>`.
         in_keys: observation, action and path-id keys, default
             ``["observation", "action", "path_id"]``.
         out_keys: the next-observation key, default ``[("next", "observation")]``.
@@ -85,6 +89,12 @@ class PathwiseWorldModel(TensorDictModuleBase):
         >>> again = wm(td.clone())["next", "observation"]  # a path is a fixed function
         >>> bool((again == td["next", "observation"]).all())
         True
+        >>> from torchrl_safetraj.models import GPDynamics
+        >>> gp = GPDynamics(2, 1).fit(data.double())
+        >>> gp_wm = PathwiseWorldModel(gp, num_paths=4, sample_kwargs={"num_features": 64})
+        >>> step = gp_wm.next_observation(obs[:4].double(), act[:4].double(), torch.arange(4))
+        >>> step.dtype, gp_wm.paths.num_features  # 32 frequencies, a cosine each
+        (torch.float64, 32)
     """
 
     def __init__(
@@ -194,71 +204,4 @@ class PathwiseWorldModel(TensorDictModuleBase):
         return tensordict
 
 
-class GPWorldModel(PathwiseWorldModel):
-    """:class:`PathwiseWorldModel` of a GP, with the GP sampler's options as arguments.
-
-    Args:
-        gp: a fitted GP dynamics model, e.g. :class:`~torchrl_safetraj.models.gp.GPDynamics`.
-
-    Keyword Args:
-        num_paths: see :class:`PathwiseWorldModel`.
-        mode: see :class:`PathwiseWorldModel`.
-        num_features: random features per path, forwarded to ``gp.sample_paths``
-            (``None``: the GP's default).
-        shared_basis: forwarded to ``gp.sample_paths`` (one frequency basis for all paths).
-        dtype: see :class:`PathwiseWorldModel`.
-        in_keys: see :class:`PathwiseWorldModel`.
-        out_keys: see :class:`PathwiseWorldModel`.
-
-    Not TorchRL's moment-matching ``torchrl.modules.models.GPWorldModel`` (a baseline that
-    propagates Gaussian beliefs); this one propagates function samples.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_safetraj.models import GPDynamics
-        >>> _ = torch.manual_seed(0)
-        >>> obs = torch.randn(30, 2, dtype=torch.float64)
-        >>> act = torch.randn(30, 1, dtype=torch.float64)
-        >>> data = TensorDict(observation=obs, action=act, batch_size=[30])
-        >>> noise = 0.01 * torch.randn(30, 2, dtype=torch.float64)
-        >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.1 * act + noise
-        >>> wm = GPWorldModel(GPDynamics(2, 1).fit(data), num_paths=4)
-        >>> td = TensorDict(observation=obs[:4], action=act[:4], path_id=torch.arange(4),
-        ...                 batch_size=[4])
-        >>> wm(td)["next", "observation"].shape
-        torch.Size([4, 2])
-    """
-
-    def __init__(
-        self,
-        gp: nn.Module,
-        *,
-        num_paths: int | None = None,
-        mode: Literal["sample", "mean"] = "sample",
-        num_features: int | None = None,
-        shared_basis: bool = False,
-        dtype: torch.dtype | None = None,
-        in_keys: list[NestedKey] | None = None,
-        out_keys: list[NestedKey] | None = None,
-    ) -> None:
-        sample_kwargs: dict[str, Any] = {"shared_basis": shared_basis}
-        if num_features is not None:
-            sample_kwargs["num_features"] = num_features
-        super().__init__(
-            gp,
-            num_paths=num_paths,
-            mode=mode,
-            dtype=dtype,
-            sample_kwargs=sample_kwargs,
-            in_keys=in_keys,
-            out_keys=out_keys,
-        )
-
-    @property
-    def gp(self) -> nn.Module:
-        """The GP dynamics model (the wrapped ``model``)."""
-        return self.model
-
-
-__all__ = ["GPWorldModel", "PathwiseWorldModel"]
+__all__ = ["PathwiseWorldModel"]

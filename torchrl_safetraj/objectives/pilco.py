@@ -112,7 +112,8 @@ class PILCOLoss(LossModule):
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_safetraj import GPWorldModel, PathwiseModelEnv, RBFPolicy, SafetyRejection
+        >>> from torchrl_safetraj import PathwiseModelEnv, PathwiseWorldModel, RBFPolicy
+        >>> from torchrl_safetraj import SafetyRejection
         >>> from torchrl_safetraj.models import GPDynamics
         >>> from torchrl_safetraj.tasks import get_task
         >>> task = get_task("cartpole")
@@ -123,7 +124,9 @@ class PILCOLoss(LossModule):
         >>> noise = 0.01 * torch.randn(40, 4, dtype=torch.float64)
         >>> data["next", "observation"] = obs + 0.1 * torch.sin(obs) + 0.01 * act + noise
         >>> env = TransformedEnv(
-        ...     PathwiseModelEnv(GPWorldModel(GPDynamics(4, 1).fit(data)), task=task, num_paths=8),
+        ...     PathwiseModelEnv(
+        ...         PathwiseWorldModel(GPDynamics(4, 1).fit(data)), task=task, num_paths=8
+        ...     ),
         ...     SafetyRejection(task.violation),
         ... )
         >>> policy = RBFPolicy.for_task(task, num_centers=10).double()
