@@ -46,7 +46,7 @@ from torchrl_safetraj.models.gp import _linear, _raw, _standardisation
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.loop import make_actor, make_world_model
+from torchrl_safetraj.trainers.experiment import make_actor, make_world_model
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 DATA_KEYS = ("observation", "action", ("next", "observation"))

@@ -50,7 +50,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from torchrl_safetraj import PILCOLoss
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import make_real_env
-from torchrl_safetraj.trainers.loop import build
+from torchrl_safetraj.trainers.experiment import build
 
 NUM_DATA = {"cartpole": 450, "panda": 1300}
 PANDA_FIXTURE = Path(__file__).parents[1] / "tests/models/data/panda_seed1_episode13.pt"

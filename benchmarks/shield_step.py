@@ -39,7 +39,7 @@ from tensordict import TensorDict
 
 from torchrl_safetraj.safety import SafetyShield
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.loop import make_actor, make_world_model
+from torchrl_safetraj.trainers.experiment import make_actor, make_world_model
 
 NUM_DATA = {"cartpole": 450, "panda": 1300}
 

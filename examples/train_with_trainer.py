@@ -1,8 +1,8 @@
 """Train a safe cart-pole policy on ``torchrl.trainers.Trainer``: the paper's episodic loop.
 
 Read top to bottom. One Trainer batch is one real episode, and each stage of the paper's loop
-(Sec. IV) is one of the library's public hooks (``torchrl_safetraj.trainers.hooks``) at its
-Trainer stage:
+(Sec. IV) is one of the library's public hooks (``torchrl_safetraj.trainers``: ``bookkeeping``,
+``refit``, ``search_rules``, ``schedules``, ``stepper``, ``warmup``) at its Trainer stage:
 
 1. a ``Collector`` (``trajs_per_batch=1``) runs the real constrained cart-pole, ended at its
    first violation (``make_real_env``: ``GymEnv("SafeCartPole-v0")`` +
@@ -24,7 +24,8 @@ Trainer stage:
    ``PolicyEvaluation`` puts the update's stats into the next episode's row.
 
 ``safetraj train`` runs this loop with run folders, checkpoints, loggers and evaluation
-rollouts (``torchrl_safetraj.trainers.loop``); the defaults here are its cart-pole settings.
+rollouts (``torchrl_safetraj.trainers.loop``; its hooks and their order: ``trainers.stages``); the
+defaults here are its cart-pole settings.
 Run ``python examples/train_with_trainer.py`` (or ``--smoke`` for a tiny budget).
 """
 
@@ -51,20 +52,14 @@ from torchrl_safetraj import (
     SafetyRejection,
 )
 from torchrl_safetraj.tasks import get_task
+from torchrl_safetraj.trainers.bookkeeping import EpisodeLog, PolicyEvaluation, RunState
 from torchrl_safetraj.trainers.evaluate import make_real_env
-from torchrl_safetraj.trainers.hooks import (
-    EpisodeLog,
-    LastSafePolicy,
-    ModelRefit,
-    PolicyEvaluation,
-    PolicyStepper,
-    RunState,
-    UpdateGuard,
-    WarmupPolicy,
-    make_lr_schedule,
-    restart_lr_schedule,
-)
 from torchrl_safetraj.trainers.metrics import UpdateStats
+from torchrl_safetraj.trainers.refit import ModelRefit
+from torchrl_safetraj.trainers.schedules import make_lr_schedule, restart_lr_schedule
+from torchrl_safetraj.trainers.search_rules import LastSafePolicy, UpdateGuard
+from torchrl_safetraj.trainers.stepper import PolicyStepper
+from torchrl_safetraj.trainers.warmup import WarmupPolicy
 
 
 @dataclass

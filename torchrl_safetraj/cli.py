@@ -436,7 +436,7 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
     if args.video is not None:
         RunDir.check_new(args.video.parent / ".safetraj-video")  # writable, creates nothing
     from torchrl_safetraj.trainers.evaluate import evaluate_policy
-    from torchrl_safetraj.trainers.loop import load_policy
+    from torchrl_safetraj.trainers.experiment import load_policy
 
     task, actor = load_policy(config, run)
     if args.shield:
@@ -457,7 +457,7 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
 def _shield(args: argparse.Namespace, config, run: RunDir, task, actor):
     """The run's actor behind a :class:`SafetyShield` on the run's last model."""
     from torchrl_safetraj.safety import SafetyShield
-    from torchrl_safetraj.trainers.loop import load_model
+    from torchrl_safetraj.trainers.experiment import load_model
 
     model, world_model = load_model(config, run)
     return SafetyShield(
@@ -542,7 +542,7 @@ def _certify(args: argparse.Namespace) -> Callable[[], int]:
     import torch
 
     from torchrl_safetraj.safety import SafetyCertificate
-    from torchrl_safetraj.trainers.loop import load_model, load_policy
+    from torchrl_safetraj.trainers.experiment import load_model, load_policy
 
     task, actor = load_policy(config, run)
     model, world_model = load_model(config, run)

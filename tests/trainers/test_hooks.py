@@ -16,23 +16,18 @@ from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.modules.feedback import lqr_gain
 from torchrl_safetraj.tasks import get_task
+from torchrl_safetraj.trainers.bookkeeping import EpisodeLog, PolicyEvaluation, RunState
 from torchrl_safetraj.trainers.evaluate import make_real_env
-from torchrl_safetraj.trainers.hooks import (
-    EpisodeLog,
-    ExplosionGuard,
-    GoalFeedbackLQR,
-    LastSafePolicy,
-    ModelRefit,
-    PolicyEvaluation,
-    PolicyStepper,
+from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UpdateStats
+from torchrl_safetraj.trainers.refit import GoalFeedbackLQR, ModelRefit
+from torchrl_safetraj.trainers.schedules import (
     RewardWidthSchedule,
-    RunState,
-    UpdateGuard,
-    WarmupPolicy,
     make_lr_schedule,
     restart_lr_schedule,
 )
-from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS, UpdateStats
+from torchrl_safetraj.trainers.search_rules import ExplosionGuard, LastSafePolicy, UpdateGuard
+from torchrl_safetraj.trainers.stepper import PolicyStepper
+from torchrl_safetraj.trainers.warmup import WarmupPolicy
 
 
 def test_run_state_phases_and_round_trip():
@@ -58,29 +53,65 @@ def test_run_state_phases_and_round_trip():
     assert copy.wall_time() >= saved["wall_time"]  # the clock continues from the saved time
 
 
+class _GradTrainer:
+    """TEST MOCK: the attributes PolicyStepper.step reads; the loss's gradient is ``grad``."""
+
+    clip_grad_norm, clip_norm = True, 1.0
+
+    def __init__(self, param, grad, *, lr=1.0):
+        self.param, self.grad = param, grad
+        self.optimizer = torch.optim.SGD([param], lr=lr)
+
+    def compute_loss(self, _batch):
+        return TensorDict(
+            loss_objective=(self.param * self.grad).sum(),
+            expected_return=torch.tensor(1.0),
+            frac_rejected=torch.tensor(0.0),
+            resample_attempts=torch.tensor(0.0),
+            num_kept=torch.tensor(2.0),
+        )
+
+
 @pytest.mark.parametrize("bad", [math.inf, math.nan])
 def test_stepper_drops_a_nonfinite_gradient_instead_of_poisoning_the_policy(bad):
     param = torch.nn.Parameter(torch.ones(3))
-    optimizer = torch.optim.Adam([param], lr=0.1)
-    param.grad = torch.tensor([1.0, bad, 1.0])
-    stepper = PolicyStepper(UpdateStats())
-    norm = stepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
-    assert not math.isfinite(norm) and param.grad is None
-    optimizer.step()
-    assert torch.equal(param.detach(), torch.ones(3))
-    param.grad = torch.tensor([3.0, 4.0, 0.0])  # a finite one is clipped to norm 1
-    assert stepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
-    torch.testing.assert_close(param.grad, torch.tensor([0.6, 0.8, 0.0]), rtol=1e-5, atol=1e-6)
+    stats = UpdateStats()
+    stepper = PolicyStepper(stats)
+    out = stepper.step(_GradTrainer(param, torch.tensor([1.0, bad, 1.0])), TensorDict())
+    assert not math.isfinite(float(out["grad_norm"])) and stats.nonfinite_grads == 1
+    assert torch.equal(param.detach(), torch.ones(3))  # the optimizer skipped the step
+    out = stepper.step(_GradTrainer(param, torch.tensor([3.0, 4.0, 0.0])), TensorDict())
+    assert float(out["grad_norm"]) == pytest.approx(5.0)  # the norm before clipping
+    # a finite gradient is clipped to norm 1, then stepped (SGD, lr 1)
+    torch.testing.assert_close(param.detach(), torch.tensor([0.4, 0.2, 1.0]))
+
+
+def test_stepper_clips_values_without_clip_grad_norm():
+    param = torch.nn.Parameter(torch.zeros(2))
+    trainer = _GradTrainer(param, torch.tensor([3.0, 0.5]))
+    trainer.clip_grad_norm = False  # as TorchRL's default step: the norm, then each value
+    out = PolicyStepper(UpdateStats()).step(trainer, TensorDict())
+    assert float(out["grad_norm"]) == pytest.approx(math.hypot(3.0, 0.5))
+    torch.testing.assert_close(param.detach(), torch.tensor([-1.0, -0.5]))
+
+
+def test_stepper_refuses_an_empty_loss_selection_and_a_trainer_without_optimizer():
+    with pytest.raises(ValueError, match="loss_components must name at least one"):
+        PolicyStepper(UpdateStats(), loss_components=())
+    trainer = _GradTrainer(torch.nn.Parameter(torch.zeros(1)), torch.ones(1))
+    trainer.optimizer = None
+    with pytest.raises(RuntimeError, match="the Trainer has no optimizer"):
+        PolicyStepper(UpdateStats()).step(trainer, TensorDict())
 
 
 def test_stepper_keeps_a_large_finite_norm_finite():
-    """TorchRL stores the norm as a float32 tensor; 1e50 must not be counted as non-finite."""
+    """A float32 norm would overflow; 1e50 must not be counted as non-finite."""
     param = torch.nn.Parameter(torch.ones(2, dtype=torch.float64))
     optimizer = torch.optim.Adam([param], lr=0.1)
     stats = UpdateStats()
     stepper = PolicyStepper(stats)
 
-    class _Trainer:  # TEST MOCK: the three attributes DefaultOptimizationStepper.step reads
+    class _Trainer:  # TEST MOCK: the attributes PolicyStepper.step reads
         clip_grad_norm, clip_norm = True, 1.0
 
         def __init__(self):
@@ -103,7 +134,7 @@ def test_stepper_keeps_a_large_finite_norm_finite():
 
 
 class _ThresholdTrainer:
-    """TEST MOCK: the attributes DefaultOptimizationStepper.step reads. Its loss pushes the
+    """TEST MOCK: the attributes PolicyStepper.step reads. Its loss pushes the
     parameter up, and its imagined rollouts keep a trajectory only while the parameter is
     below 1 (as a policy that pushes the cart harder and harder would)."""
 
@@ -594,13 +625,12 @@ def test_explosion_guard_refuses_settings_that_judge_nothing(bad):
 
 
 def test_stepper_drops_a_gradient_the_guard_refuses():
-    param = torch.nn.Parameter(torch.ones(2))
-    optimizer = torch.optim.Adam([param], lr=0.1)
+    param = torch.nn.Parameter(torch.zeros(2))
     seen = []
-    stepper = PolicyStepper(UpdateStats(), accept=lambda norm: seen.append(norm) or norm < 4.0)
-    param.grad = torch.tensor([3.0, 4.0])
-    assert stepper._compute_and_clip_grad_norm(optimizer, True, 1.0) == pytest.approx(5.0)
-    assert param.grad is None and seen == [pytest.approx(5.0)]
-    param.grad = torch.tensor([0.0, 3.0])  # accepted, then clipped to norm 1
-    stepper._compute_and_clip_grad_norm(optimizer, True, 1.0)
-    torch.testing.assert_close(param.grad, torch.tensor([0.0, 1.0]))
+    stats = UpdateStats()
+    stepper = PolicyStepper(stats, accept=lambda norm: seen.append(norm) or norm < 4.0)
+    out = stepper.step(_GradTrainer(param, torch.tensor([3.0, 4.0])), TensorDict())
+    assert float(out["grad_norm"]) == pytest.approx(5.0) and seen == [pytest.approx(5.0)]
+    assert torch.equal(param.detach(), torch.zeros(2))  # refused: no step
+    stepper.step(_GradTrainer(param, torch.tensor([0.0, 3.0])), TensorDict())  # accepted
+    torch.testing.assert_close(param.detach(), torch.tensor([0.0, -1.0]))  # clipped to norm 1

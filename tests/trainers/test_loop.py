@@ -25,13 +25,15 @@ from torchrl.checkpoint._checkpoint import StateDictCheckpointAdapter
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Transform
 
+import torchrl_safetraj.trainers.experiment as experiment
 import torchrl_safetraj.trainers.loop as loop
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.tasks.cartpole import CartPoleParams, cartpole_step
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import evaluate_policy, evaluation_metrics, make_real_env
-from torchrl_safetraj.trainers.loop import Run, load_policy
+from torchrl_safetraj.trainers.experiment import load_policy
+from torchrl_safetraj.trainers.loop import Run
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 from torchrl_safetraj.transforms import GradientDecay
@@ -337,7 +339,7 @@ def test_an_update_whose_gradients_explode_falls_back_and_is_counted(tmp_path, c
 @pytest.mark.parametrize(("decay", "present"), [(1.0, False), (0.85, True)])
 def test_gradient_decay_joins_the_imagined_env_only_below_one(tmp_path, decay, present):
     config = tiny_config(tmp_path, gradient_decay=decay)
-    transforms = list(loop.build(config).model_env.transform)
+    transforms = list(experiment.build(config).model_env.transform)
     assert any(isinstance(t, GradientDecay) and t.decay == decay for t in transforms) is present
 
 
@@ -451,7 +453,7 @@ def test_an_episode_with_nan_observations_stops_the_run_naming_it(tmp_path, monk
         env.append_transform(broken)
         return env
 
-    monkeypatch.setattr(loop, "make_real_env", broken_env)
+    monkeypatch.setattr(experiment, "make_real_env", broken_env)
     config = tiny_config(tmp_path, random_episodes=2, episodes=1)
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     broken.active = lambda: session.exp.state.episodes_done == 1  # the second episode, -1
@@ -486,7 +488,7 @@ def test_a_warm_up_too_short_for_a_fit_stops_the_run_saying_what_to_change(tmp_p
         env.append_transform(EndAtOnce())
         return env
 
-    monkeypatch.setattr(loop, "make_real_env", one_step_env)
+    monkeypatch.setattr(experiment, "make_real_env", one_step_env)
     config = tiny_config(tmp_path, random_episodes=1, episodes=1)
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
     with pytest.raises(
@@ -616,7 +618,7 @@ def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize(("task", "restart"), [("cartpole", True), ("panda", True)])
 def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, restart):
-    model, _ = loop.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
+    model, _ = experiment.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
     assert model.restart is restart
     flipped = TrainConfig(task=task, gp_restart=not restart).resolve()
-    assert loop.make_world_model(flipped, get_task(task))[0].restart is not restart
+    assert experiment.make_world_model(flipped, get_task(task))[0].restart is not restart

@@ -17,8 +17,9 @@ from torchrl.envs import TransformedEnv
 from torchrl_safetraj.envs.model_env import PathwiseModelEnv
 from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.objectives.pilco import PILCOLoss
-from torchrl_safetraj.trainers.hooks import ModelRefit, RunState
+from torchrl_safetraj.trainers.bookkeeping import RunState
 from torchrl_safetraj.trainers.metrics import UpdateStats
+from torchrl_safetraj.trainers.refit import ModelRefit
 from torchrl_safetraj.trainers.selection import BestImaginedPolicy
 from torchrl_safetraj.transforms.safety import SafetyRejection
 

@@ -256,7 +256,7 @@ sys.modules["ray"] = None  # test mock: no Ray
 from torchrl_safetraj.cli import main
 from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.loop import build
+from torchrl_safetraj.trainers.experiment import build
 
 build(TrainConfig(episodes=1, policy_steps=1, num_paths=4).resolve()).collector.shutdown()
 sys.exit(main(["sweep", "--seeds", "0", "--output-dir", {str(tmp_path / "s")!r}]))

@@ -62,7 +62,7 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             composes its objective from ``"task_reward"`` and ``"penalty"``.
         reward_width: the width ``r`` is scored with; ``None`` (default) is the task's
             (the paper's). Set it, or use :meth:`widened`, to optimise a smoother surrogate
-            with the same maximiser (:class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
+            with the same maximiser (:class:`~torchrl_safetraj.trainers.schedules.RewardWidthSchedule`).
         resample_on_reset: draw fresh paths on every full reset (default). A partial reset
             (a ``"_reset"`` mask) never redraws: the other rows keep their function.
         pool_size: ``Q >= P`` functions per draw (default ``P``). With ``Q > P`` every full

@@ -201,7 +201,7 @@ class RBFPolicy(nn.Module):
             init_weight_std: standard deviation of the initial weights, see the class.
             init_lengthscale: initial length-scale of every feature.
             goal_feedback: add :meth:`GoalFeedback.for_task` (gain zero until set, e.g. by
-                the LQR of a model: :class:`~torchrl_safetraj.trainers.hooks.GoalFeedbackLQR`).
+                the LQR of a model: :class:`~torchrl_safetraj.trainers.refit.GoalFeedbackLQR`).
             center_spread: ``"operating"`` or ``"initial"``, see above.
             fan_in_scaling: see the class.
 

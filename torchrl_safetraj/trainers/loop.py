@@ -1,51 +1,25 @@
-"""The episodic model-based loop of the paper on :class:`torchrl.trainers.Trainer`.
+"""The episodic model-based loop of the paper on :class:`torchrl.trainers.Trainer`, in a folder.
 
-=======================================  ===========================================================
-paper (Sec. IV, V)                       here (TorchRL part)
-=======================================  ===========================================================
-real system, episode ends at violation   ``GymEnv`` + ``SafetyRejection(terminate=True)``
-J random episodes pre-train the model    :class:`~.hooks.WarmupPolicy` in the same ``Collector``
-data of all episodes                     ``TensorDictReplayBuffer(LazyTensorStorage)``
-GP dynamics (Eqs. 3-6), refit per ep.    :class:`~torchrl_safetraj.models.gp.GPDynamics`, warm-started
-                                         (``--world-model ensemble``: :class:`~torchrl_safetraj.models.ensemble.EnsembleDynamics`)
-P pathwise samples (Eq. 7), horizon T    ``PathwiseModelEnv`` + ``SafetyRejection`` (flags only)
-expected return (Eq. 8), rejection       :class:`~torchrl_safetraj.objectives.pilco.PILCOLoss`
-RBF policy (Eq. 9)                       :class:`~torchrl_safetraj.modules.rbf.RBFPolicy`
-policy search                            K Adam steps per episode, clipped, lr decayed
-=======================================  ===========================================================
-
-The Trainer's batch is one real episode (``Collector(..., frames_per_batch=1,
-trajs_per_batch=1)``: one frame per collector iteration, so an episode never starts with
-a policy that is about to be replaced). The stage-by-stage hooks are in :mod:`.hooks`.
+:class:`Run` builds a run's components (:func:`~.experiment.build`), its Trainer, and the
+hooks of :data:`~.stages.RUN_HOOKS` in their order; it writes the metrics rows, the logger's
+records and the checkpoints (:mod:`.checkpoints`), and resumes a run, inside an update if a
+checkpoint cut it off there. Only public TorchRL API: the policy step is an
+``OptimizationStepper`` (:class:`~.stepper.PolicyStepper`), the checkpoints are the Trainer's
+own ``Checkpoint``, and the rest of a cut off update runs through ``Trainer.optim_steps``.
 """
 
 from __future__ import annotations
 
 import os
 import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
-from torchrl.checkpoint import Checkpoint, CheckpointError
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, TensorDictRoundRobinWriter
-from torchrl.envs import Compose, EnvBase, TransformedEnv
+from torchrl.checkpoint import Checkpoint
 from torchrl.record.loggers import Logger, WandbLogger
-from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase, UpdateWeights
+from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
 
-from torchrl_safetraj.envs.model_env import PathwiseModelEnv
-from torchrl_safetraj.models.ensemble import EnsembleDynamics
-from torchrl_safetraj.models.gp import GPDynamics
-from torchrl_safetraj.models.world_model import PathwiseWorldModel
-from torchrl_safetraj.modules.rbf import RBFPolicy
-from torchrl_safetraj.objectives.pilco import PILCOLoss
-from torchrl_safetraj.tasks.base import Task
+from torchrl_safetraj.trainers.bookkeeping import EpisodeCheck, EpisodeLog, PolicyEvaluation
+from torchrl_safetraj.trainers.checkpoints import RunCheckpoints, UpdateProgress
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.evaluate import (
     EVAL_EPISODES,
@@ -53,204 +27,22 @@ from torchrl_safetraj.trainers.evaluate import (
     evaluation_metrics,
     make_real_env,
 )
-from torchrl_safetraj.trainers.hooks import (
-    EpisodeLog,
-    ExplosionGuard,
-    GoalFeedbackLQR,
-    LastSafePolicy,
-    ModelRefit,
-    PolicyEvaluation,
-    PolicyStepper,
-    RewardWidthSchedule,
-    RunState,
-    UpdateGuard,
-    WarmupPolicy,
-    make_lr_schedule,
-    restart_lr_schedule,
-)
+from torchrl_safetraj.trainers.experiment import build
 from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
 from torchrl_safetraj.trainers.metrics import UpdateStats
 from torchrl_safetraj.trainers.plots import plot_runs
 from torchrl_safetraj.trainers.progress import Progress
-from torchrl_safetraj.trainers.run_dir import RunDir, RunError
+from torchrl_safetraj.trainers.refit import GoalFeedbackLQR, ModelRefit
+from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.schedules import (
+    RewardWidthSchedule,
+    make_lr_schedule,
+    restart_lr_schedule,
+)
+from torchrl_safetraj.trainers.search_rules import ExplosionGuard, LastSafePolicy, UpdateGuard
 from torchrl_safetraj.trainers.selection import BestImaginedPolicy
-from torchrl_safetraj.transforms.gradient import GradientDecay
-from torchrl_safetraj.transforms.safety import SafetyRejection
-
-
-@dataclass
-class Experiment:
-    """Everything a run is made of (built by :func:`build`)."""
-
-    config: TrainConfig
-    task: Task
-    env: EnvBase
-    replay_buffer: TensorDictReplayBuffer
-    model: GPDynamics | EnsembleDynamics
-    world_model: PathwiseWorldModel
-    model_env: TransformedEnv
-    policy: RBFPolicy
-    actor: TensorDictModule
-    loss: PILCOLoss
-    optimizer: torch.optim.Optimizer
-    collector: Collector
-    state: RunState
-
-
-#: transitions the first model fit needs (``transition_pairs``)
-_MIN_TRANSITIONS = 2
-
-
-def build(config: TrainConfig) -> Experiment:
-    """Builds the components of a run from a resolved config (no files are touched).
-
-    Examples:
-        >>> exp = build(TrainConfig(episodes=1, policy_steps=1, num_paths=4).resolve())
-        >>> exp.model_env.batch_size, exp.loss.mode
-        (torch.Size([4]), 'rejection')
-        >>> exp.collector.shutdown()
-    """
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    task = config.make_task()
-    state = RunState(random_episodes=config.random_episodes, episodes=config.episodes)
-    env = make_real_env(task)
-    replay_buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(state.total_episodes * task.horizon)
-    )
-    model, world_model = make_world_model(config, task)
-    model_env = TransformedEnv(
-        PathwiseModelEnv(
-            world_model,
-            task=task,
-            num_paths=config.num_paths,
-            pool_size=config.path_pool or None,
-            # a pool is drawn once per update (ModelRefit), never per step
-            resample_on_reset=not (config.fixed_samples or config.path_pool),
-        ),
-        Compose(
-            SafetyRejection(task.violation),  # flags only: the loss masks, never resets
-            # lambda = 1 would pass the gradient unchanged: no transform in the hot loop then
-            *([GradientDecay(config.gradient_decay)] if config.gradient_decay < 1 else []),
-        ),
-    )
-    policy, actor = make_actor(config, task)
-    loss = PILCOLoss(
-        actor,
-        model_env,
-        horizon=config.horizon,
-        mode=config.safety,
-        max_resample_attempts=config.max_resample_attempts,
-        compile_policy=config.compile_policy,
-    )
-    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    collector = Collector(
-        env,
-        WarmupPolicy(actor, env.action_spec, state),
-        frames_per_batch=1,
-        total_frames=-1,
-        trajs_per_batch=1,
-        traj_format="cat",
-        auto_register_policy_transforms=False,  # the RBF policy is stateless
-    )
-    return Experiment(
-        config=config,
-        task=task,
-        env=env,
-        replay_buffer=replay_buffer,
-        model=model,
-        world_model=world_model,
-        model_env=model_env,
-        policy=policy,
-        actor=actor,
-        loss=loss,
-        optimizer=optimizer,
-        collector=collector,
-        state=state,
-    )
-
-
-def make_world_model(
-    config: TrainConfig, task: Task
-) -> tuple[GPDynamics | EnsembleDynamics, PathwiseWorldModel]:
-    """The dynamics model of ``config.world_model`` (not fitted) and its world model.
-
-    The world model draws its paths in the pipeline dtype, lazily: the model env's first
-    reset comes after :class:`~.hooks.ModelRefit`'s first fit.
-
-    Examples:
-        >>> from torchrl_safetraj.tasks import get_task
-        >>> config = TrainConfig(world_model="ensemble").resolve()
-        >>> model, world_model = make_world_model(config, get_task("cartpole"))
-        >>> type(model).__name__, world_model.dtype, world_model.num_paths
-        ('EnsembleDynamics', torch.float32, None)
-    """
-    dtype = getattr(torch, config.dtype)
-    if config.world_model == "ensemble":
-        model = EnsembleDynamics(task.obs_dim, task.action_dim)
-        return model, PathwiseWorldModel(model, dtype=dtype)
-    gp = GPDynamics(
-        task.obs_dim,
-        task.action_dim,
-        num_inducing=config.num_inducing,
-        min_lengthscale=config.gp_min_lengthscale,
-        mean=config.gp_mean,
-        restart=config.gp_restart,
-        max_iter=config.gp_max_iter,
-    )
-    return gp, PathwiseWorldModel(
-        gp, sample_kwargs={"num_features": config.num_features}, dtype=dtype
-    )
-
-
-def make_actor(config: TrainConfig, task: Task) -> tuple[RBFPolicy, TensorDictModule]:
-    """The RBF policy (in the pipeline dtype) and its TensorDict actor."""
-    policy = RBFPolicy.for_task(
-        task,
-        recipe=config.recipe,
-        num_centers=config.num_centers,
-        init_weight_std=config.init_weight_std,
-        init_lengthscale=config.policy_lengthscale,
-        goal_feedback=config.goal_feedback,
-        center_spread=config.center_spread,
-        fan_in_scaling=config.fan_in_scaling,
-    ).to(getattr(torch, config.dtype))
-    return policy, TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
-
-
-def load_policy(config: TrainConfig, run: RunDir) -> tuple[Task, TensorDictModule]:
-    """The task and the actor of ``run``'s last (whole) checkpoint.
-
-    Raises:
-        ValueError: if the checkpoint has no policy that fits the config.
-    """
-    task = config.make_task()
-    _, actor = make_actor(config, task)
-    _load_component(run, "policy", actor, what="policy")
-    return task, actor
-
-
-def load_model(
-    config: TrainConfig, run: RunDir
-) -> tuple[GPDynamics | EnsembleDynamics, PathwiseWorldModel]:
-    """The dynamics model of ``run``'s last (whole) checkpoint (the one the last policy
-    update used) and a world model of it built as the run's (no paths drawn).
-
-    Raises:
-        ValueError: if the checkpoint has no model that fits the config.
-    """
-    model, world_model = make_world_model(config, config.make_task())
-    name = f"trainer_module.{config.world_model}"
-    _load_component(run, name, model, what=f"{config.world_model} model")
-    return model, world_model
-
-
-def _load_component(run: RunDir, name: str, value, *, what: str) -> None:
-    """Loads the component ``name`` of ``run``'s last checkpoint into ``value``."""
-    try:
-        Checkpoint(**{name: value}).load(run.latest_checkpoint(), components=[name])
-    except Exception as err:  # a foreign or damaged checkpoint
-        raise ValueError(f"cannot load the {what} of {run.path}: {err}") from None
+from torchrl_safetraj.trainers.stages import HookTable
+from torchrl_safetraj.trainers.stepper import PolicyStepper
 
 
 def run_threads(threads: int | None) -> int:
@@ -265,97 +57,12 @@ def run_threads(threads: int | None) -> int:
     return os.cpu_count() or 1
 
 
-class _RunTrainer(Trainer):
-    """TorchRL's ``Trainer`` whose checkpoints are written by ``save`` (the run folder's
-    verified, rotated checkpoints) instead of to ``save_trainer_file`` directly."""
-
-    def __init__(self, *, save: Callable[[], None], **kwargs) -> None:
-        super().__init__(**kwargs)
-        self._save_to_run = save
-
-    def _save_trainer(self) -> None:
-        self._save_to_run()
-
-
-class UpdateProgress(TrainerHookBase):
-    """Where the policy update after the latest real episode stands (checkpointed).
-
-    A checkpoint is written after every episode, before its update, every
-    ``checkpoint_interval`` seconds inside the update and after it. This records which of
-    these it is, and what continuing an update needs: the steps done, their
-    :class:`~.metrics.UpdateStats`, the seconds spent, the start states of the loss and the
-    parameters :class:`~.hooks.UpdateGuard` would undo a step to.
-
-    Args:
-        state: the run's :class:`~.hooks.RunState`.
-        stats: the update's statistics.
-        refit: the :class:`~.hooks.ModelRefit` hook (start states, start time).
-        guard: the :class:`~.hooks.UpdateGuard` (its undo point).
-
-    Examples:
-        >>> state = RunState(random_episodes=1, episodes=2)
-        >>> state.episodes_done = 1  # the random episode is in: the first update is due
-        >>> update = UpdateProgress(state=state, stats=UpdateStats(), refit=None, guard=None)
-        >>> update.pending
-        True
-        >>> update.start(); update.finish(); update.pending
-        False
-    """
-
-    def __init__(
-        self, *, state: RunState, stats: UpdateStats, refit: ModelRefit, guard: UpdateGuard
-    ):
-        self.state = state
-        self.stats = stats
-        self.refit = refit
-        self.guard = guard
-        self.running = False  # between the GP fit and the end of the policy steps
-        self.finished_after = -1  # episodes done when the latest update ended
-        self.resumed: dict[str, Any] | None = None  # an update cut off in a checkpoint
-
-    @property
-    def pending(self) -> bool:
-        """Whether the update after the latest episode has not run (or not to its end)."""
-        return self.state.updating and self.finished_after != self.state.episodes_done
-
-    def start(self) -> None:
-        self.running = True
-
-    def finish(self) -> None:
-        if self.running:
-            self.running, self.finished_after = False, self.state.episodes_done
-
-    def state_dict(self) -> dict[str, Any]:
-        running = self.running
-        return {
-            "finished_after": self.finished_after,
-            "running": running,
-            "stats": dict(vars(self.stats)) if running else {},
-            "elapsed_s": time.perf_counter() - self.refit.started if running else 0.0,
-            "start": self.refit.start.to_dict() if running else {},
-            "last_kept": self.guard.last_kept if running else None,
-            "in_a_row": (self.guard.infeasible_in_a_row, self.guard.empty_in_a_row)
-            if running
-            else (0, 0),
-        }
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.finished_after = int(state_dict["finished_after"])
-        self.running = False
-        self.resumed = dict(state_dict) if state_dict["running"] else None
-
-    def register(self, trainer: Trainer, name: str = "update_progress") -> None:
-        trainer.register_module(name, self)
-
-
 class Run:
     """A training run in its folder: builds the Trainer, its hooks and its logger.
 
     The run takes the folder's writer lock (:meth:`RunDir.lock`) until :meth:`train` ends.
-    A checkpoint is written after every real episode and before the update that follows it
-    (the random episodes are never lost to a crash in the first update), every
-    ``config.checkpoint_interval`` seconds inside an update, and after it. A resumed run
-    continues from the newest whole checkpoint, inside an update if it was cut off there.
+    Checkpoints are written as :mod:`.checkpoints` says; a resumed run continues from the
+    newest whole checkpoint, inside an update if it was cut off there.
 
     Args:
         config: the resolved config.
@@ -391,7 +98,6 @@ class Run:
         self.progress = None
         self._eval_env = None  # the real env of the evaluation rollouts, reused
         self._video_env = None  # the same, rendering
-        self._saved_at = time.monotonic()
         self.explosion_guard = None
         if config.explosion_factor:
             self.explosion_guard = ExplosionGuard(
@@ -405,8 +111,8 @@ class Run:
             on_step=self._on_policy_step,
             accept=None if self.explosion_guard is None else self.explosion_guard.accept,
         )
-        self.trainer = trainer = _RunTrainer(
-            save=self._save_checkpoint,
+        checkpoint = Checkpoint()  # the Trainer registers its components on it
+        self.trainer = trainer = Trainer(
             collector=exp.collector,
             total_frames=state.total_episodes * exp.task.horizon,
             frame_skip=1,
@@ -420,26 +126,16 @@ class Run:
             clip_norm=config.clip_norm,
             progress_bar=False,  # ours counts episodes and policy steps, not frames
             seed=config.seed,
-            save_trainer_interval=0,  # a checkpoint after every episode
-            save_trainer_file=run.checkpoint_path,
-            checkpoint=Checkpoint(),
+            checkpoint=checkpoint,  # no save_trainer_file: the hooks write the checkpoints
             auto_log_optim_steps=False,
         )
         # Trainer(seed=...) re-seeds the env, which resets it, after the collector's own reset:
         # without a fresh reset the first stored observation would not be the state stepped from
         exp.collector.reset()
-        trainer.register_op("batch_process", self._check_episode)  # before it is stored
-        trainer.register_op("batch_process", ReplayBufferTrainer(exp.replay_buffer).extend)
-        state.register(trainer)
-        # named after the kind ("gp", "ensemble"): a GP run's checkpoint keeps its old name
-        trainer.register_module(config.world_model, exp.model)
-        EpisodeLog(state=state, task=exp.task, write=self._write_row).register(trainer)
-        trainer.register_op("pre_steps_log", self._checkpoint_before_update)
         self.lr_schedule = make_lr_schedule(
             exp.optimizer, decay=config.lr_decay, steps=config.policy_steps
         )
         self.safe_policy = LastSafePolicy(exp.policy)
-        self.safe_policy.register(trainer)
         self.refit = ModelRefit(
             state=state,
             model=exp.model,
@@ -450,7 +146,6 @@ class Run:
             stats=stats,
             on_start=self._on_update_start,
         )
-        self.refit.register(trainer)
         self.goal_feedback = None
         if exp.policy.feedback is not None:
             self.goal_feedback = GoalFeedbackLQR(
@@ -460,7 +155,6 @@ class Run:
                 replay_buffer=exp.replay_buffer,
                 task=exp.task,
             )
-            self.goal_feedback.register(trainer)
         self.guard = UpdateGuard(
             stats,
             [p for group in exp.optimizer.param_groups for p in group["params"]],
@@ -468,9 +162,6 @@ class Run:
             min_kept_fraction=config.min_kept_fraction,
             fallback=self._fall_back if config.fallback else None,
         )
-        if self.explosion_guard is not None:  # an update it ends takes no step: before the guard
-            self.explosion_guard.register(trainer)
-        self.guard.register(trainer)  # after the refit's start states, before post_optim hooks
         self.selection = None
         if config.select_interval:
             self.selection = BestImaginedPolicy(
@@ -482,10 +173,7 @@ class Run:
                 interval=config.select_interval,
                 min_kept_fraction=config.min_kept_fraction,
             )
-            self.selection.register(trainer)
         self.update = UpdateProgress(state=state, stats=stats, refit=self.refit, guard=self.guard)
-        self.update.register(trainer)
-        self.lr_schedule.register(trainer)
         self.reward_width = None
         if config.reward_width_start not in (None, exp.task.reward_width):
             self.reward_width = RewardWidthSchedule(
@@ -494,94 +182,78 @@ class Run:
                 steps=round(config.reward_width_steps * config.policy_steps),
                 updates=config.reward_width_updates,
             )
-            self.reward_width.register(trainer)
-        trainer.register_op("post_optim", self._checkpoint_in_update)  # after the lr decay
-        UpdateWeights(exp.collector, update_weights_interval=1).register(trainer)
-        PolicyEvaluation(
-            state=state, refit=self.refit, stats=stats, evaluate=self._evaluate
-        ).register(trainer)
-        trainer.register_op("post_steps_log", lambda batch: self.update.finish())
-        trainer.register_op("shutdown", self._finish)
+        self.checkpoints = RunCheckpoints(
+            run=run,
+            checkpoint=checkpoint,
+            state=state,
+            replay_buffer=exp.replay_buffer,
+            update=self.update,
+            interval=config.checkpoint_interval,
+        )
+        self.hooks = HookTable()
+        self.hooks.register(
+            trainer,
+            {
+                "run": self,
+                "episode_check": EpisodeCheck(
+                    state=state, replay_buffer=exp.replay_buffer, run_path=run.path
+                ),
+                "replay_buffer": ReplayBufferTrainer(exp.replay_buffer),
+                "run_state": state,
+                "model": exp.model,
+                "episode_log": EpisodeLog(
+                    state=state, task=exp.task, write=self._write_row, trainer=trainer
+                ),
+                "checkpoints": self.checkpoints,
+                "last_safe_policy": self.safe_policy,
+                "model_refit": self.refit,
+                "goal_feedback_lqr": self.goal_feedback,
+                "explosion_guard": self.explosion_guard,
+                "update_guard": self.guard,
+                "best_imagined_policy": self.selection,
+                "update_progress": self.update,
+                "lr_scheduler": self.lr_schedule,
+                "reward_width": self.reward_width,
+                "update_weights": UpdateWeights(exp.collector, update_weights_interval=1),
+                "policy_evaluation": PolicyEvaluation(
+                    state=state, refit=self.refit, stats=stats, evaluate=self._evaluate
+                ),
+            },
+            # named after the kind ("gp", "ensemble"): the checkpoint says which model it holds
+            names={"model": config.world_model},
+        )
         if resume:
-            self._load(run.latest_checkpoint())
+            self.checkpoints.load(trainer, run.latest_checkpoint())
             run.truncate_metrics(state.episodes_done)
             # a fresh env stream for the episodes still to come (re-seeding resets the env)
             exp.collector.set_seed(config.seed + 1000 * state.episodes_done)
             exp.collector.reset()
 
-    # -- checkpoints ----------------------------------------------------------------------
-    def _save_checkpoint(self) -> None:
-        metadata = {
-            "episodes_done": self.exp.state.episodes_done,
-            "update_steps": self.update.stats.steps if self.update.running else 0,
-            "replay_capacity": self.exp.replay_buffer.storage.max_size,
-        }
-        self.run.save_checkpoint(self.trainer._sync_checkpoint_components(), metadata=metadata)
-        self._saved_at = time.monotonic()
-
-    def _checkpoint_before_update(self, batch) -> None:
-        if self.exp.state.updating:  # else the Trainer's own checkpoint follows at once
-            self._save_checkpoint()
-
-    def _checkpoint_in_update(self) -> None:
-        if time.monotonic() - self._saved_at >= self.config.checkpoint_interval:
-            self._save_checkpoint()
-
-    def _load(self, path) -> None:
-        """Loads the checkpoint at ``path``; a run extended with more episodes loads its
-        replay buffer at the saved size, then moves it into the larger one.
-
-        Raises:
-            RunError: if the checkpoint lacks a component of this run (another version).
-        """
-        buffer = self.exp.replay_buffer
-        size = buffer.storage.max_size
-        saved = self.run.checkpoint_metadata(path).get("replay_capacity", size)
-        if saved != size:
-            _replace_storage(buffer, saved)
-        try:
-            self.trainer.load_from_file(path)
-        except CheckpointError as err:
-            raise RunError(
-                f"cannot resume from {path}: {err}; it was written by another version of "
-                "torchrl_safetraj or with other options: start a new run (its config.yaml is a "
-                "--config file)."
-            ) from err
-        if saved != size:
-            data = buffer[:]
-            _replace_storage(buffer, size)
-            buffer.extend(data)
-
+    # -- resuming ------------------------------------------------------------------------
     def _run_pending_update(self) -> None:
-        """The update the checkpoint was written before (or inside), then its checkpoint."""
-        trainer, resumed = self.trainer, self.update.resumed
-        if resumed is None:
-            trainer.optim_steps(None)  # the GP refit and K policy steps, as in the loop
-        else:
-            self._restore_update(resumed)
-            for _ in range(self.config.policy_steps - self.update.stats.steps):
-                trainer._optim_count += 1
-                try:
-                    sub_batch = trainer._process_optim_batch_hook(None)
-                except StopIteration:
-                    break
-                trainer.optimization_stepper.step(trainer, sub_batch)
-                trainer._post_optim_hook()
-        trainer._post_steps_hook()
-        trainer._post_steps_log_hook(None)
-        self._save_checkpoint()
+        """The update the checkpoint was written before (or inside), then the stages that
+        follow it in a Trainer batch (the last writes the checkpoint after the update).
 
-    def _restore_update(self, resumed: dict[str, Any]) -> None:
+        The policy steps run through ``Trainer.optim_steps`` (every ``process_optim_batch``
+        and ``post_optim`` hook of the Trainer runs); a resumed update skips the
+        ``pre_optim_steps`` hooks, whose work :meth:`_restore_update` restores. The
+        ``post_steps`` and ``post_steps_log`` stages run the hooks of :attr:`hooks`.
+        """
+        if self.update.resumed is None:
+            self.trainer.optim_steps(None)  # the model refit and K policy steps, as in the loop
+        else:
+            self._restore_update()
+            remaining = self.config.policy_steps - self.update.stats.steps
+            with self.hooks.resuming_update():
+                self.trainer.optim_steps(None, optim_steps_per_batch=remaining)
+        self.hooks.run("post_steps")
+        self.hooks.run("post_steps_log")
+
+    def _restore_update(self) -> None:
         """Puts the hooks back where a checkpoint inside an update left them; the model
         env draws fresh paths from the restored model."""
-        exp = self.exp
-        vars(self.update.stats).update(resumed["stats"])
-        guard = self.guard
-        guard.last_kept = resumed["last_kept"]
-        guard.infeasible_in_a_row, guard.empty_in_a_row = resumed.get("in_a_row", (0, 0))
-        self.refit.start = TensorDict(resumed["start"], batch_size=[exp.model_env.batch_size[0]])
-        self.refit.started = time.perf_counter() - float(resumed["elapsed_s"])
-        exp.model_env.base_env.resample()
+        self.update.restore()
+        self.exp.model_env.base_env.resample()
         if self.selection is not None:
             self.selection.rescore()
         if self.reward_width is not None:
@@ -590,39 +262,10 @@ class Run:
                 self.reward_width()
         self.update.start()
         if self.progress is not None:
-            fit_s = exp.state.update["model_fit_s"]
+            fit_s = self.exp.state.update["model_fit_s"]
             self.progress.start_update(fit_s, steps_done=self.update.stats.steps)
 
     # -- hook callbacks ------------------------------------------------------------------
-    def _check_episode(self, batch: TensorDictBase) -> None:
-        """Refuses a real episode with non-finite observations or rewards (nothing of it
-        is stored, logged or checkpointed), and a warm-up that leaves the model fewer than
-        the 2 transitions a fit needs (random episodes end at their first violation)."""
-        state = self.exp.state
-        data = len(self.exp.replay_buffer) + batch.shape[0]
-        if state.episodes_done + 1 == state.random_episodes and data < _MIN_TRANSITIONS:
-            raise RunError(
-                f"the {state.random_episodes} random episode(s) gave {data} real "
-                f"transition(s) (an episode ends at its first violation), fewer than the "
-                f"{_MIN_TRANSITIONS} the model's first fit needs; start the run again with more "
-                f"--random-episodes (or a constraint the start states keep)"
-            )
-        for key in ("observation", ("next", "observation"), ("next", "reward")):
-            values = batch.get(key)
-            bad = ~torch.isfinite(values.reshape(values.shape[0], -1)).all(-1)
-            if bad.any():
-                steps = bad.nonzero().flatten().tolist()
-                phase = "random" if state.collecting_random else "policy"
-                raise RunError(
-                    f"real episode {state.next_episode} ({phase}) has non-finite "
-                    f"{'/'.join(key) if isinstance(key, tuple) else key} values at step(s) "
-                    f"{', '.join(map(str, steps[:5]))}{', ...' if len(steps) > 5 else ''}: "
-                    f"the env returned NaN or inf. Nothing of this episode was stored; "
-                    f"{self.run.path} keeps its checkpoint after {state.episodes_done} "
-                    f"episode(s). Fix the env, then continue with safetraj train --resume "
-                    f"{self.run.path}"
-                )
-
     def _write_row(self, row: dict) -> None:
         self.safe_policy.record(row)
         self.run.append_metrics(row)
@@ -715,6 +358,8 @@ class Run:
                 env.close()
 
     # -- running -------------------------------------------------------------------------
+
+    # -- running -------------------------------------------------------------------------
     def train(self) -> list[dict]:
         """Runs the remaining episodes (first the rest of an update a checkpoint cut off);
         returns all metrics rows of the run. Releases the folder's lock when it ends."""
@@ -738,20 +383,4 @@ class Run:
         return self.run.read_metrics()
 
 
-def _replace_storage(buffer: TensorDictReplayBuffer, size: int) -> None:
-    """Gives ``buffer`` an empty storage of ``size`` transitions and a fresh writer."""
-    buffer.set_storage(LazyTensorStorage(size))
-    buffer.set_writer(TensorDictRoundRobinWriter())
-
-
-__all__ = [
-    "Experiment",
-    "Run",
-    "UpdateProgress",
-    "run_threads",
-    "build",
-    "load_model",
-    "load_policy",
-    "make_actor",
-    "make_world_model",
-]
+__all__ = ["Run", "run_threads"]

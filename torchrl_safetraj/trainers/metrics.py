@@ -3,10 +3,10 @@
 One row per real episode (docs/train.md describes each column). Its update columns, from
 ``expected_return`` on, describe the policy update that produced the policy the episode ran;
 :class:`UpdateStats` accumulates them over the update's policy steps. It is the one record
-the update's hooks share: :class:`~.hooks.PolicyStepper` writes each step's loss outputs into
-it, :class:`~.hooks.UpdateGuard` reads them to undo or end, :class:`~.hooks.ExplosionGuard`
-counts the steps whose gradient it dropped, :class:`~.hooks.PolicyEvaluation` summarises them
-into the row.
+the update's hooks share: :class:`~.stepper.PolicyStepper` writes each step's loss outputs
+into it, :class:`~.search_rules.UpdateGuard` reads them to undo or end,
+:class:`~.search_rules.ExplosionGuard` counts the steps whose gradient it dropped, and
+:class:`~.bookkeeping.PolicyEvaluation` summarises them into the row.
 """
 
 from __future__ import annotations

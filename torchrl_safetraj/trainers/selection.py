@@ -16,19 +16,20 @@ import torch
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from torchrl_safetraj.objectives.pilco import PILCOLoss
-from torchrl_safetraj.trainers.hooks import ModelRefit, RunState, state_copy
+from torchrl_safetraj.trainers.bookkeeping import RunState, state_copy
 from torchrl_safetraj.trainers.metrics import UpdateStats
+from torchrl_safetraj.trainers.refit import ModelRefit
 
 
 class BestImaginedPolicy(TrainerHookBase):
     """Ends every policy update with the best-scoring parameters it visited.
 
     Before the first policy step and after every ``interval``-th one (after
-    :class:`~.hooks.UpdateGuard` has undone a step that kept too few trajectories), the
+    :class:`~.search_rules.UpdateGuard` has undone a step that kept too few trajectories), the
     current parameters are scored by one imagined rollout without a graph
     (:meth:`~torchrl_safetraj.objectives.PILCOLoss.imagined_returns`) from the update's start
     states, at the task's own reward width (not the widened one of
-    :class:`~.hooks.RewardWidthSchedule`). The score is the kept trajectories' return summed
+    :class:`~.schedules.RewardWidthSchedule`). The score is the kept trajectories' return summed
     and divided by all ``P`` of them: the paper's Eq. 8 estimate ``J`` times the kept
     fraction, as if a rejected trajectory earned nothing, so a violating trajectory never
     adds to a score and of two policies with the same ``J`` the one the model predicts safe
@@ -40,16 +41,16 @@ class BestImaginedPolicy(TrainerHookBase):
     update's goal feedback gain). If no parameters qualified, the policy stays where the
     steps left it.
 
-    With ``fixed_samples`` (:class:`~.hooks.ModelRefit`) every score of an update meets the
+    With ``fixed_samples`` (:class:`~.refit.ModelRefit`) every score of an update meets the
     same functions and start states, so scores differ by the policy only. The candidates'
     best is checkpointed; a resumed update draws fresh paths and re-scores it on them.
 
     Args:
         loss: the update's :class:`~torchrl_safetraj.objectives.PILCOLoss`.
         policy: the module whose ``state_dict`` is kept and loaded (the loss's actor's).
-        refit: the :class:`~.hooks.ModelRefit` hook (the update's start states).
+        refit: the :class:`~.refit.ModelRefit` hook (the update's start states).
         stats: the update's :class:`~.metrics.UpdateStats` (its step count).
-        state: the :class:`~.hooks.RunState`.
+        state: the :class:`~.bookkeeping.RunState`.
 
     Keyword Args:
         interval: policy steps between scores, ``>= 1``.
@@ -163,9 +164,10 @@ class BestImaginedPolicy(TrainerHookBase):
         self._scored_at = int(state_dict["scored_at"])
 
     def register(self, trainer: Trainer, name: str = "best_imagined_policy") -> None:
-        """Register after :class:`~.hooks.GoalFeedbackLQR` (the start is scored with this
-        update's gain), after :class:`~.hooks.UpdateGuard` (undone steps are scored undone)
-        and before ``UpdateWeights`` (the collector gets the winner)."""
+        """Registers :meth:`start`, :meth:`after_step` and :meth:`finish`; in a run, at their
+        places in :data:`~.stages.RUN_HOOKS` (after :class:`~.refit.GoalFeedbackLQR`: the start
+        is scored with this update's gain; after :class:`~.search_rules.UpdateGuard`: undone
+        steps are scored undone; before ``UpdateWeights``: the collector gets the winner)."""
         trainer.register_op("pre_optim_steps", self.start)
         trainer.register_op("post_optim", self.after_step)
         trainer.register_op("post_steps", self.finish)
