@@ -17,8 +17,9 @@ collapsed bound ``log N(y | 0, Q + s^2 I)`` :func:`sparse_objective` (autograd),
 The hyper-parameters travel as one raw tensor ``(D, E + 2)``: ``E`` raw length-scales, the raw
 signal variance and the raw noise variance, mapped to their values by gpytorch's softplus
 constraints (so the fitted modules' state dicts are gpytorch's). The kernel is
-:func:`._kernel.correlation` times the signal variance, with its exponent clamped at ``-600`` (``exp(-600) ~ 1e-261``): far-apart
-inputs then never produce subnormal floats, which made fits about 20x slower on these CPUs.
+:func:`._kernel.correlation` times the signal variance, with its exponent clamped at ``-600``
+(``exp(-600) ~ 1e-261``): far-apart inputs then never produce subnormal floats, whose
+arithmetic slows the fit down on CPUs without flush-to-zero (docs/gp_dynamics.md#numerics).
 
 A fit from scratch first optimises on a random subset of at most ``subset_size`` points, an
 evaluation ``(N / subset_size)^3`` times cheaper, then refines on all the data from there; a

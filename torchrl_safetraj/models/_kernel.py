@@ -12,8 +12,8 @@ squared norms folded in, in base 2 for ``exp2``) and the RBF policy's
 (:meth:`~torchrl_safetraj.modules.rbf.RBFPolicy.kernels`: two GEMMs over all action networks).
 
 ``min_exponent`` clamps the exponent from below (the fit uses ``-600``, ``exp(-600) ~ 1e-261``):
-far-apart inputs then never produce subnormal floats, which made fits about 20x slower on
-x86 CPUs without flush-to-zero.
+far-apart inputs then never produce subnormal floats, whose arithmetic is slow on x86 CPUs
+without flush-to-zero (docs/gp_dynamics.md#numerics).
 """
 
 from __future__ import annotations

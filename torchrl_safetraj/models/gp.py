@@ -219,9 +219,9 @@ class GPDynamics(nn.Module):
         also fits from the default start (with ``restart``; else only if the warm start
         diverges), and each output keeps the hyper-parameters of
         whichever start reached its lower loss on all the data: a warm start from a fit on
-        few transitions can stay where an output is all noise (on the cart-pole the cart's
-        acceleration kept a noise variance of 0.12 against 4e-5, 3.2 nats per datum worse, and
-        its paths left out the pole's pull on the cart). With ``mean="linear"`` the linear
+        few transitions can stay where an output is all noise (on the cart-pole it kept the
+        cart's acceleration as noise, and its paths left out the pole's pull on the cart:
+        docs/notes/2026-12-22-gp-restart.md). With ``mean="linear"`` the linear
         mean is fitted first, in closed form, and the GPs on its residuals.
 
         Args:
@@ -482,10 +482,9 @@ class GPDynamics(nn.Module):
         """L-BFGS on one output: ``y (1, n)``, ``raw (1, E + 2)``, ``inducing (1, M, E)``.
 
         The outputs are independent, but one L-BFGS on their summed loss shares its line search
-        and curvature history between them and converges more slowly: on six sets of N = 1000
-        cart-pole transitions, with the same iterations, it ended 0.02 nats per transition and
-        output below the per-output runs in held-out log-likelihood, and on one of them took
-        5.5 s against their 3.0 s (docs/benchmarks.md).
+        and curvature history between outputs of different scales: with the same iterations it
+        ends at a worse held-out likelihood, and takes longer
+        (docs/notes/2026-12-24-benchmark-history.md#one-l-bfgs-run-per-output-2026-12-22).
         """
         params = [raw] if inducing is None else [raw, inducing]
         objective = self._objective(x, y, sparse=inducing is not None)

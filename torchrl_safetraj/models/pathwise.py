@@ -79,9 +79,11 @@ def orthogonal_gaussian(
 
     Each block of ``dim`` rows is a Haar-distributed orthogonal matrix (Gram-Schmidt on the rows
     of a standard normal matrix, twice for accuracy, vectorised over all blocks: a batched
-    LAPACK QR of that many tiny matrices was 50x slower) with its rows scaled by the norms of
-    that matrix's rows. Those norms are i.i.d. chi-distributed and independent of the rows'
-    directions, which alone determine the orthogonal matrix, so each row is exactly ``N(0, I)``.
+    LAPACK QR of that many tiny matrices is far slower:
+    docs/notes/2026-12-24-benchmark-history.md#where-the-time-went) with its rows scaled by
+    the norms of that matrix's rows. Those norms are i.i.d. chi-distributed and independent of
+    the rows' directions, which alone determine the orthogonal matrix, so each row is exactly
+    ``N(0, I)``.
 
     Args:
         shape: leading shape, the last entry being the number of rows ``F``.
@@ -447,15 +449,16 @@ def draw_paths(
 ) -> GPSamplePaths:
     """Draws ``num_paths`` posterior function samples (Eq. 7).
 
-    The random features' numbers are drawn in float32 (``torch.randn`` is 4x slower in float64
-    on CPU, and their rounding has no statistical effect) and used in the posterior's dtype, as
-    are the observation-noise draws and the solve for the update weights; the prior at the
-    support points (``P S J`` cosines per output, most of a draw's cost) is
-    evaluated in the paths' ``dtype``, in chunks of paths. For the exact GP its rounding error
-    ``delta`` reaches a path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm
-    below 1, so float32 draws stay at float32 accuracy (tested against float64 draws of the
-    same random numbers). The chunks depend on the sizes only, so a draw with a given
-    ``generator`` state is the same whatever the dtype.
+    The random features' numbers are drawn in float32 (``torch.randn`` is several times slower
+    in float64 on CPU, and their rounding has no statistical effect:
+    docs/notes/2026-12-24-benchmark-history.md#where-the-time-went) and used in the posterior's
+    dtype, as are the observation-noise draws and the solve for the update weights; the prior at
+    the support points (``P S J`` cosines per output, most of a draw's cost) is evaluated in the
+    paths' ``dtype``, in chunks of paths. For the exact GP its rounding error ``delta`` reaches
+    a path at the data as ``K (K + s^2 I)^{-1} delta``, a smoother of norm below 1, so float32
+    draws stay at float32 accuracy (tested against float64 draws of the same random numbers).
+    The chunks depend on the sizes only, so a draw with a given ``generator`` state is the same
+    whatever the dtype.
 
     Args:
         posterior: an :class:`~.posterior.ExactPosterior` or :class:`~.posterior.SparsePosterior`.
@@ -505,7 +508,7 @@ def draw_paths(
             "max_memory."
         )
     factory = {"dtype": solve_dtype, "device": support.device}
-    draws = {"dtype": torch.float32, "device": support.device}  # 4x faster than float64 randn
+    draws = {"dtype": torch.float32, "device": support.device}  # randn: float64 is slower
     num_freq = -(-num_features // 2)
     amplitude = (posterior.outputscale / num_freq).sqrt()  # (D,)
     input_scale = 1.0 / (input_std * lengthscale)  # (D, E)
@@ -553,8 +556,9 @@ def draw_paths(
             normalised = torch.cat([omega.transpose(-1, -2), phase.unsqueeze(-2)], dim=-2)
             normalised, rho = normalised.to(dtype), rho.to(dtype).unsqueeze(-1)
             for part in _slices(size[0], inner):
-                # (p, D, J, S) features and a row-vector product: 4.5 s against 5.5 s for the
-                # (p, D, S, J) layout at P = 1000, F = 4096, 2 threads (docs/benchmarks.md)
+                # (p, D, J, S) features (the support last) and a row-vector product: faster
+                # than the (p, D, S, J) layout with 2 threads
+                # (docs/notes/2026-12-24-benchmark-history.md#on-the-idle-machine-2026-12-20)
                 features = torch.matmul(normalised[part].transpose(-1, -2), support_t).cos_()
                 at = torch.matmul(rho[part].transpose(-1, -2), features).squeeze(-2)  # (p, D, S)
                 prior_at_support[sl][part] = amplitude[:, None] * at

@@ -21,10 +21,11 @@ step), so holding it needs a feedback gain of about 30 N per radian within a few
 radian of the top. An RBF network (Eq. 9) can represent that only through large weights on
 centres close together, which Adam's bounded steps take thousands of steps to reach; a
 policy search from the still start finds the swing-up long before it finds the hold
-(docs/train.md). The gated term gives the policy that feedback as parameters of their own,
-and :func:`lqr_gain` on the learned model's linearisation gives them a value to start from:
-the model decides the gain, the task only says where the goal is and what the gain trades
-off. Away from the goal the gate is ``exp(-large)``, so the swing-up is the RBF network's.
+(docs/notes/2026-12-20-hold-feedback-and-gradient-decay.md). The gated term gives the policy
+that feedback as parameters of their own, and :func:`lqr_gain` on the learned model's
+linearisation gives them a value to start from: the model decides the gain, the task only
+says where the goal is and what the gain trades off. Away from the goal the gate is
+``exp(-large)``, so the swing-up is the RBF network's.
 """
 
 from __future__ import annotations

@@ -83,10 +83,10 @@ class PILCOLoss(LossModule):
 
     **Why penalty mode ends trajectories.** Past a bound the penalty bump is behind the
     trajectory, so a rollout that runs on would keep collecting reward outside the constraint
-    and the gradient there points outwards: on the true cart-pole dynamics, 2000 Adam steps
-    of the full-length penalty objective left all 20 evaluation starts out of bounds, and
-    1000 steps of the ended one reached a task return of 13 with 1 of 20
-    (docs/notes/2026-12-cartpole-study.md).
+    and the gradient there points outwards: on the true cart-pole dynamics a search on the
+    full-length penalty objective drives the cart out of bounds from every start, one on the
+    ended objective from almost none
+    (docs/notes/2026-12-cartpole-study.md#policy-search-without-a-model-the-optimiser-is-the-bottleneck).
     The real episode ends at the first violation (Sec. IV-B), so the ended return is also
     the one the real system pays.
 

@@ -194,7 +194,7 @@ class Task:
             obs: states, ``(*batch, D)``.
             width: the saturating width to score with (default: :attr:`reward_width`, the
                 paper's); a wider one is a smoother surrogate with the same maximiser
-                (see :class:`~torchrl_safetraj.trainers.hooks.RewardWidthSchedule`).
+                (see :class:`~torchrl_safetraj.trainers.schedules.RewardWidthSchedule`).
         """
         d = self.target_distance(obs)
         return torch.exp(-0.5 * (d / (self.reward_width if width is None else width)) ** 2)

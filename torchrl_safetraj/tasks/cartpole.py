@@ -175,7 +175,7 @@ def _derivatives(state: Array, force: Array, params: CartPoleParams, xp) -> Arra
         -3.0 * m * l * theta_dot**2 * sin * cos - 6.0 * (big_m + m) * g * sin - 6.0 * net * cos
     ) / (l * den)
     if xp is np and state.ndim == force.ndim == 1:  # one state (the gymnasium env): scalars,
-        return np.array([x_dot, theta_dot, x_acc, theta_acc])  # 3x faster than broadcast + stack
+        return np.array([x_dot, theta_dot, x_acc, theta_acc])  # cheaper than broadcast + stack
     return xp.stack(_BROADCAST[xp](x_dot, theta_dot, x_acc, theta_acc), -1)
 
 
@@ -276,7 +276,8 @@ def cartpole_features(obs: Tensor) -> Tensor:
 
 
 #: ``"default"``: the search that finds the swing-up and the hold within 8 episodes
-#: (docs/train.md); ``"paper"``: :data:`~torchrl_safetraj.tasks.recipe.PAPER` over 8 episodes.
+#: (docs/train.md#measured-runs); ``"paper"``: :data:`~torchrl_safetraj.tasks.recipe.PAPER`
+#: over 8 episodes.
 RECIPES: dict[str, Recipe] = {
     "default": BASE.derive(
         "default",

@@ -59,9 +59,9 @@ DT = 12.0 / 50
 HORIZON = 50
 TARGET = (-0.4, 0.0, 0.3)
 CEILING = 0.85
-#: a ceiling that binds: 3.3 cm above the ready pose's end-effector (0.487 m), above all but
-#: 0.2 % of the start states, under the peak of 43 of 50 random episodes, while the reach the
-#: defaults learn under 0.85 m peaks at 0.47-0.51 m (docs/panda_model.md, "A ceiling that binds")
+#: a ceiling that binds: 3.3 cm above the ready pose's end-effector (0.487 m), so nearly every
+#: start state is safe while most random episodes, and the reach the defaults learn under
+#: 0.85 m, come up against it (docs/panda_model.md#a-ceiling-that-binds)
 BINDING_CEILING = 0.52
 #: the penalty's centre sits this far below the ceiling (the paper's 0.75 m under 0.85 m)
 PENALTY_OFFSET = 0.1
@@ -156,7 +156,8 @@ def end_effector_position(obs: Tensor) -> Tensor:
     The chain is read by pytorch-kinematics from the same URDF file PyBullet loads, then
     evaluated as a product of seven transforms that are linear in ``sin q_j`` and ``cos q_j``
     (:func:`_link_terms`, cached per dtype and device), multiplied pairwise in three batched
-    products: a forward pass 4-5x faster than the generic chain evaluation (benchmarks/fk.py).
+    products: a forward pass several times faster than the generic chain evaluation
+    (docs/benchmarks.md#panda-forward-kinematics).
     Plain autograd, so derivatives of any order exist.
 
     Args:
@@ -229,9 +230,8 @@ def panda_action_limits(
     ``low = clip(lower - q, -b, b)`` and ``high = clip(upper - q, -b, b)``, so inside the limits
     they contain 0, and beyond one they leave only moves back. Why: the joint the reward cannot
     see (the wrist, ``q_7``, turns the grasp target about its own axis) drifts into its stop,
-    and a GP fitted on transitions pinned at a stop has chaotic paths everywhere (a 50-step
-    Jacobian product of 10^21 along a reach far from the stops, against 1 without those
-    transitions; docs/panda_model.md).
+    and a GP fitted on transitions pinned at a stop has chaotic paths everywhere, even along
+    reaches far from the stops (docs/panda_model.md#joint-stops).
 
     Args:
         obs: Panda states ``[q, q̇]``, ``(*batch, 14)``.
@@ -272,7 +272,8 @@ class PandaTask(Task):
         return end_effector_position(obs)
 
 
-#: ``"default"``: the reach from the first updates, refined over 25 episodes (docs/train.md);
+#: ``"default"``: the reach from the first updates, refined over 25 episodes
+#: (docs/train.md#measured-runs);
 #: ``"paper"``: :data:`~torchrl_safetraj.tasks.recipe.PAPER` over the paper's 25 episodes.
 RECIPES: dict[str, Recipe] = {
     "default": BASE.derive(
@@ -386,8 +387,8 @@ def make_panda_task(
 
 
 #: random episodes before the first fit under the binding ceiling: a random episode there ends
-#: at its first violation, often within 1-4 steps, and one gave a model so unsure that it
-#: rejected every imagined trajectory for updates on end (docs/panda_model.md)
+#: at its first violation, within a few steps, so one leaves too few transitions to learn from
+#: (docs/panda_model.md#a-ceiling-that-binds)
 BINDING_RANDOM_EPISODES = 3
 
 
