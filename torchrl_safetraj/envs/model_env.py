@@ -69,8 +69,8 @@ class PathwiseModelEnv(ModelBasedEnvBase):
             reset rolls out ``P`` distinct functions of the pool chosen at random, so with
             ``resample_on_reset=False`` the policy steps between two :meth:`resample` calls
             see fresh minibatches of one fixed pool (common random numbers) without paying
-            for a draw each: at ``P = 100`` a per-path-basis draw costs about as much as the
-            rollout it serves (docs/benchmarks.md).
+            for a draw each: a per-path-basis draw costs about as much as the rollout it
+            serves (docs/notes/2026-12-18-path-pool.md#step-cost-pool-against-redraw).
         device: the env's device.
 
     Paths are drawn lazily: at the first full reset (or the first step, if that comes

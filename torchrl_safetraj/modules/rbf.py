@@ -27,8 +27,9 @@ reaches exactly ``+-1`` at ``z = +-pi/2`` with zero slope there, and so maps any
 
 **Fan-in scaling.** The sum is taken over ``weights / sqrt(N_c)``, the same function class as
 Eq. 9, with two consequences that do not depend on ``N_c``. First, random initial weights of
-std ``s`` give a sum of std about ``s`` near the centres; with plain weights, 50 centres near
-``x_0`` add up to a near-constant force of about 6 N at ``s = 0.1`` (docs/train.md). Second,
+std ``s`` give a sum of std about ``s`` near the centres; with plain weights the centres near
+``x_0`` add up to a near-constant force
+(docs/notes/2026-12-cartpole-study.md#why-rejection-sampling-gets-stuck-here). Second,
 an Adam step moves every weight by about the learning rate, and with plain weights that moves
 the sum by up to ``N_c`` times the learning rate, because all the centres near ``x_0`` respond
 together. With the scaling it moves by at most ``sqrt(N_c)`` times the learning rate.
@@ -50,7 +51,8 @@ from torchrl_safetraj.tasks.base import Task
 
 #: default initial length-scale, as in the PILCO toolbox's cart-pole settings.
 _INIT_LENGTHSCALE = 1.0
-#: initial weight std: with the fan-in scaling, about that of the initial sum (docs/train.md).
+#: initial weight std: with the fan-in scaling, about that of the initial sum
+#: (docs/notes/2026-12-cartpole-study.md#scaling-the-rbf-sum-the-variants-tried).
 _INIT_WEIGHT_STD = 0.3
 #: slope of ``saturate`` at 0: ``(9 + 3) / 8``.
 _SATURATION_SLOPE = 1.5
@@ -267,7 +269,7 @@ class RBFPolicy(nn.Module):
 
         ``-|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2``: two
         GEMMs over all ``U`` networks and no ``(*batch, U, N_c, F)`` tensor of differences,
-        1.6x faster forward and backward at 256 rows and 100 centres (``benchmarks/policy.py``).
+        faster forward and backward (docs/benchmarks.md#the-rbf-policys-kernel-sum).
         Its rounding is about ``eps |phi / l|^2`` (a relative 1.5e-5 of a float32 kernel at
         ``theta_dot = 15``, ``l = 0.3``); the exponent is clamped at 0, which rounding can
         exceed. A float64 ``phi`` promotes a float32 policy, as broadcasting would.
