@@ -296,6 +296,24 @@ def test_warmup_policy_is_random_then_the_actor():
     assert policy(td.clone())["action"].item() == 3.0
 
 
+def test_a_scaled_warmup_draws_the_same_uniforms_over_a_part_of_the_range():
+    task = get_task("cartpole")
+    env = make_real_env(task)
+    actor = TensorDictModule(lambda obs: torch.zeros(1), ["observation"], ["action"])
+    state = RunState(random_episodes=1, episodes=1)
+    full = WarmupPolicy(actor, env.action_spec, state)
+    fifth = WarmupPolicy(actor, env.action_spec, state, scale=0.2)
+    td = env.reset()
+    torch.manual_seed(0)
+    wide = torch.stack([full(td.clone())["action"] for _ in range(200)])
+    torch.manual_seed(0)
+    narrow = torch.stack([fifth(td.clone())["action"] for _ in range(200)])
+    torch.testing.assert_close(narrow, 0.2 * wide)  # the cart-pole's range is centred at 0
+    assert narrow.abs().max() <= 2.0 and narrow.abs().max() > 1.8
+    with pytest.raises(ValueError, match=r"scale must lie in \(0, 1\], got 0.0"):
+        WarmupPolicy(actor, env.action_spec, state, scale=0.0)
+
+
 def _refit(state: RunState) -> tuple[ModelRefit, UpdateStats]:
     """A ModelRefit for its ``start_states`` alone (no model, buffer or env needed)."""
     stats = UpdateStats()

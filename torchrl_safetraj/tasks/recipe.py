@@ -90,6 +90,7 @@ BASE = Recipe(
     {
         "episodes": 10,
         "random_episodes": 1,
+        "random_action_scale": 1.0,
         "num_paths": 64,
         "num_features": 256,
         "fixed_samples": False,

@@ -54,6 +54,7 @@ class TrainConfig:
     seed: int = 0  #: seed of torch, numpy and the real env.
     episodes: int | None = None  #: E, real episodes run with the learned policy.
     random_episodes: int | None = None  #: J, random-policy episodes that pre-train the GP.
+    random_action_scale: float | None = None  #: their actions span this fraction of the range.
     # -- the imagined side -------------------------------------------------------------
     world_model: str = "gp"  #: dynamics model: GPDynamics or the PETS EnsembleDynamics.
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
@@ -253,7 +254,7 @@ class TrainConfig:
                 "select_interval must be an integer >= 0 (policy steps between scores; 0: "
                 f"the update ends with its last policy), got {self.select_interval!r}."
             )
-        for name in ("lr_decay", "gradient_decay"):
+        for name in ("lr_decay", "gradient_decay", "random_action_scale"):
             value = getattr(self, name)
             if not _is_number(value) or not 0 < value <= 1:
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")

@@ -112,7 +112,7 @@ def build(config: TrainConfig) -> Experiment:
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     collector = Collector(
         env,
-        WarmupPolicy(actor, env.action_spec, state),
+        WarmupPolicy(actor, env.action_spec, state, scale=config.random_action_scale),
         frames_per_batch=1,
         total_frames=-1,
         trajs_per_batch=1,
