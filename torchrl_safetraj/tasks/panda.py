@@ -386,16 +386,16 @@ def make_panda_task(
     )
 
 
-#: random episodes before the first fit under the binding ceiling: a random episode there ends
-#: at its first violation, within a few steps, so one leaves too few transitions to learn from
-#: (docs/panda_model.md#a-ceiling-that-binds)
-BINDING_RANDOM_EPISODES = 3
+#: the warm-up's random actions under the binding ceiling span this fraction of the range: a
+#: uniform random episode there ends at its first violation within a few steps, too few data
+#: for the first fit (docs/panda_model.md#a-ceiling-that-binds)
+BINDING_RANDOM_ACTION_SCALE = 0.2
 
 
 def make_low_ceiling_panda_task(*, ceiling: float = BINDING_CEILING, **options) -> PandaTask:
     """The Panda under the ceiling that binds (:data:`BINDING_CEILING`, task ``"panda-low-ceiling"``):
-    :func:`make_panda_task` with that ceiling, whose default recipe starts with
-    :data:`BINDING_RANDOM_EPISODES` random episodes (the paper recipe keeps its one).
+    :func:`make_panda_task` with that ceiling, whose default recipe's random warm-up moves at
+    :data:`BINDING_RANDOM_ACTION_SCALE` of the action range (the paper recipe keeps the whole).
 
     Args:
         ceiling: the ceiling's height (m).
@@ -403,16 +403,16 @@ def make_low_ceiling_panda_task(*, ceiling: float = BINDING_CEILING, **options) 
 
     Examples:
         >>> task = make_low_ceiling_panda_task()
-        >>> task.ceiling, task.recipe()["random_episodes"], task.recipe("paper")["random_episodes"]
-        (0.52, 3, 1)
+        >>> task.ceiling, task.recipe()["random_action_scale"], task.recipe("paper")["random_action_scale"]
+        (0.52, 0.2, 1.0)
     """
     task = make_panda_task(ceiling=ceiling, **options)
     default = task.recipe().derive(
         "default",
-        description="the Panda as tuned here, with more warm-up data under a low ceiling",
-        random_episodes=BINDING_RANDOM_EPISODES,
-        notes={"random_episodes": "a random episode ends at its first violation, often within "
-               "1-4 steps: one gave too few data to learn from (docs/panda_model.md)"},
+        description="the Panda as tuned here, with a slower random warm-up under a low ceiling",
+        random_action_scale=BINDING_RANDOM_ACTION_SCALE,
+        notes={"random_action_scale": "a uniform random episode ends at its first violation "
+               "within a few steps: too few data for the first fit (docs/panda_model.md)"},
     )  # fmt: skip
     return dataclasses.replace(
         task, name="panda-low-ceiling", recipes={**task.recipes, "default": default}
