@@ -35,12 +35,17 @@ def gated(box_task, make_linear_gp):
     return gate, actor
 
 
+def _action(gate, x=(0.3, 0.2)):
+    return gate(TensorDict(observation=torch.tensor(x, dtype=F64)))["action"]
+
+
 def test_a_policy_that_passes_runs_and_is_kept(gated):
     gate, actor = gated
+    assert gate.deployed == "learned"  # before any decision: the actor
     decision = gate.decide()
     assert decision.deployed == "learned" and decision.certificate.violations == 0
     assert decision.bound == pytest.approx(1 - 0.05 ** (1 / 200))
-    assert torch.equal(gate.certified["module.push"], torch.tensor([0.0], dtype=F64))
+    assert gate.has_certified and gate.certified_actor.module.push.item() == 0.0
 
 
 def test_a_failing_policy_runs_the_backup_until_one_is_certified_then_that_one(gated, box_task):
@@ -49,32 +54,32 @@ def test_a_failing_policy_runs_the_backup_until_one_is_certified_then_that_one(g
         actor.module.push.fill_(1.0)
     first = gate.decide()
     assert first.deployed == "backup" and first.certificate.violations == 200
-    td = TensorDict(observation=torch.tensor([0.3, 0.2], dtype=F64))
-    with gate.deployment(first):
-        assert torch.equal(gate(td.clone())["action"], box_task.backup_action(td["observation"]))
-    assert gate(td.clone())["action"].item() == 1.0  # the actor again after the episode
+    x = torch.tensor([0.3, 0.2], dtype=F64)
+    assert torch.equal(_action(gate), box_task.backup_action(x))
 
     with torch.no_grad():
         actor.module.push.fill_(0.0)
-    assert gate.decide().deployed == "learned"
+    assert gate.decide().deployed == "learned" and _action(gate).item() == 0.0
     with torch.no_grad():
         actor.module.push.fill_(1.0)
     later = gate.decide()
     assert later.deployed == "certified"
-    with gate.deployment(later):
-        assert gate(td.clone())["action"].item() == 0.0  # the certified still policy
+    assert _action(gate).item() == 0.0  # the certified still policy
     assert actor.module.push.item() == 1.0  # the search goes on from its own policy
 
 
-def test_the_kept_policy_is_in_the_state_dict(gated, box_task, make_linear_gp):
+def test_the_kept_policy_and_the_decision_are_in_the_state_dict(gated, box_task, make_linear_gp):
     gate, actor = gated
     gate.decide()
-    state = gate.state_dict()
+    with torch.no_grad():
+        actor.module.push.fill_(1.0)
+    assert gate.decide().deployed == "certified"
     fresh_actor = TensorDictModule(_Push(1.0), ["observation"], ["action"])
     model = make_linear_gp([torch.zeros(200, 2, dtype=F64)])
     fresh = DeploymentGate(fresh_actor, model, box_task, max_violation_prob=0.05)
-    fresh.load_state_dict(state)
-    assert torch.equal(fresh.certified["module.push"], torch.tensor([0.0], dtype=F64))
+    fresh.load_state_dict(gate.state_dict())
+    assert fresh.deployed == "certified" and fresh.has_certified
+    assert _action(fresh).item() == 0.0
 
 
 @pytest.mark.parametrize("eps", [0.0, 1.0, -0.1, True, "0.1"])

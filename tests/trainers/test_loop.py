@@ -622,3 +622,23 @@ def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, rest
     assert model.restart is restart
     flipped = TrainConfig(task=task, gp_restart=not restart).resolve()
     assert experiment.make_world_model(flipped, get_task(task))[0].restart is not restart
+
+
+@pytest.mark.parametrize(("eps", "deployed"), [(1e-6, "backup"), (0.999, "learned")])
+def test_a_gated_run_runs_what_the_gate_deployed_and_records_it(tmp_path, eps, deployed):
+    """A bound can never reach 1e-6 (at N = 1000 it is at least 0.003): every policy episode
+    runs the cart-pole's brake; at 0.999 every policy passes unless all 1000 rollouts fail."""
+    config = tiny_config(tmp_path, max_violation_prob=eps)
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    rows = session.train()
+    policy_rows = [r for r in rows if r["phase"] == "policy"]
+    assert [r["deployed"] for r in policy_rows] == [deployed] * len(policy_rows)
+    assert all(0.0 < r["violation_bound"] <= 1.0 for r in policy_rows)
+    assert math.isnan(rows[0]["violation_bound"])  # the random episode: no certificate
+    data = session.exp.replay_buffer[:]
+    first = rows[0]["env_steps"]  # the policy episodes' transitions follow the random ones
+    obs, act = data["observation"][first:], data["action"][first:]
+    brake = session.exp.task.backup_action(obs.double())
+    assert torch.allclose(act.double(), brake, atol=1e-5) == (deployed == "backup")
+    saved = RunDir.open(config.run_dir).read_metrics()
+    assert [r["deployed"] for r in saved if r["phase"] == "policy"] == [deployed] * len(policy_rows)

@@ -12,8 +12,7 @@ backup_action`): an initial policy is not safe by itself.
 ``deployed``                what the real episode runs
 ==========================  ============================================================
 ``"learned"``               the update's policy: its bound is ``<= max_violation_prob``
-``"certified"``             the last policy whose bound was (its parameters, swapped in
-                            for the episode by :meth:`DeploymentGate.deployment`)
+``"certified"``             the last policy whose bound was (a copy the gate keeps)
 ``"backup"``                ``task.backup_action(x)`` at every step (no policy certified)
 ==========================  ============================================================
 
@@ -23,8 +22,7 @@ robot, not what the optimiser starts from.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -70,9 +68,9 @@ class DeploymentGate(nn.Module):
         dtype: the pipeline dtype (default: the model's).
         sample_kwargs: extra arguments of ``model.sample_paths``.
 
-    ``forward(tensordict)`` is the policy the real episode runs: the actor, or the backup
-    action while :meth:`deployment` of a ``"backup"`` decision is active. The kept parameters
-    are in the module's state (``state_dict``), so a checkpoint resumes with them.
+    ``forward(tensordict)`` is the policy the real episode runs: what the last
+    :meth:`decide` deployed (the actor before any decision). The kept copy and the decision are
+    in the module's state (``state_dict``), so a checkpoint resumes with them.
 
     Examples:
         >>> import torch
@@ -94,8 +92,7 @@ class DeploymentGate(nn.Module):
         >>> decision.deployed, decision.bound > 0.05  # nothing certified yet: the brake runs
         ('backup', True)
         >>> at = TensorDict(observation=torch.tensor([0.2, 0.0, 0.0, 0.0], dtype=torch.float64))
-        >>> with gate.deployment(decision):  # the brake toward the centre: -20 N/m x 0.2 m
-        ...     gate(at).get("action")
+        >>> gate(at).get("action")  # the brake toward the centre: -20 N/m x 0.2 m
         tensor([-4.], dtype=torch.float64)
     """
 
@@ -132,53 +129,37 @@ class DeploymentGate(nn.Module):
             dtype=dtype,
             sample_kwargs=sample_kwargs,
         )
-        self.certified: dict[str, torch.Tensor] | None = None
-        self.backup_active = False
+        self.certified_actor = copy.deepcopy(actor)  # holds the last certified parameters
+        self.has_certified = False
+        self.deployed = "learned"
         self.in_keys = actor.in_keys
         self.out_keys = actor.out_keys
 
     def decide(self) -> GateDecision:
-        """Certifies the actor's current parameters under the model (fresh paths) and keeps
-        them if they pass."""
+        """Certifies the actor's current parameters under the model (fresh paths), keeps a copy
+        if they pass, and sets what :meth:`forward` runs until the next decision."""
         certificate = self.certify(self.actor)
         if certificate.bound <= self.max_violation_prob:
-            self.certified = _copy(self.actor.state_dict())
-            return GateDecision("learned", certificate)
-        return GateDecision("backup" if self.certified is None else "certified", certificate)
-
-    @contextmanager
-    def deployment(self, decision: GateDecision) -> Iterator[None]:
-        """While active, :meth:`forward` runs what ``decision`` deploys; on exit the actor
-        has the update's parameters again."""
-        if decision.deployed not in DEPLOYED:
-            raise ValueError(
-                f"DeploymentGate: unknown deployment {decision.deployed!r}; one of {DEPLOYED}."
-            )
-        learned = _copy(self.actor.state_dict())
-        if decision.deployed == "certified":
-            self.actor.load_state_dict(self.certified)
-        self.backup_active = decision.deployed == "backup"
-        try:
-            yield
-        finally:
-            self.backup_active = False
-            self.actor.load_state_dict(learned)
+            self.certified_actor.load_state_dict(self.actor.state_dict())
+            self.has_certified = True
+            self.deployed = "learned"
+        else:
+            self.deployed = "certified" if self.has_certified else "backup"
+        return GateDecision(self.deployed, certificate)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.backup_active:  # a Python bool, set once per episode
-            observation = tensordict.get(self.in_keys[0])
-            return tensordict.set(self.out_keys[0], self.task.backup_action(observation))
-        return self.actor(tensordict)
+        if self.deployed == "learned":  # a Python string, set once per episode
+            return self.actor(tensordict)
+        if self.deployed == "certified":
+            return self.certified_actor(tensordict)
+        observation = tensordict.get(self.in_keys[0])
+        return tensordict.set(self.out_keys[0], self.task.backup_action(observation))
 
     def get_extra_state(self) -> dict:
-        return {"certified": self.certified}
+        return {"has_certified": self.has_certified, "deployed": self.deployed}
 
     def set_extra_state(self, state: dict) -> None:
-        self.certified = state["certified"]
-
-
-def _copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {key: value.detach().clone() for key, value in state.items()}
+        self.has_certified, self.deployed = state["has_certified"], state["deployed"]
 
 
 __all__ = ["DEPLOYED", "DeploymentGate", "GateDecision"]

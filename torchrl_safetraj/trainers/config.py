@@ -90,6 +90,8 @@ class TrainConfig:
     reward_width_start: float | None = None  #: reward width at each update's start (task's: off).
     reward_width_steps: float | None = None  #: fraction of K over which it narrows.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
+    # -- safety at deployment ------------------------------------------------------------
+    max_violation_prob: float | None = None  #: gate: a policy runs if its bound is at most this.
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
     name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
@@ -192,6 +194,14 @@ class TrainConfig:
             raise ValueError(
                 f"task {self.task!r} has no real environment to train on: give the Task an "
                 "env_id, a gymnasium id its module registers (docs/tasks.md#writing-a-task)."
+            )
+        if self.max_violation_prob is not None and not (
+            _is_number(self.max_violation_prob) and 0 < self.max_violation_prob < 1
+        ):
+            raise ValueError(
+                "max_violation_prob must be a probability in (0, 1) (a policy runs on the real "
+                "system if its certified violation bound is at most it) or none, got "
+                f"{self.max_violation_prob!r}."
             )
         if self.threads is not None:
             _integer("threads", self.threads, 1)

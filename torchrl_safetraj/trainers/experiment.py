@@ -38,6 +38,7 @@ from torchrl_safetraj.models.gp import GPDynamics
 from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
+from torchrl_safetraj.safety.gate import DeploymentGate
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.bookkeeping import RunState
 from torchrl_safetraj.trainers.config import TrainConfig
@@ -65,6 +66,7 @@ class Experiment:
     optimizer: torch.optim.Optimizer
     collector: Collector
     state: RunState
+    gate: DeploymentGate | None = None
 
 
 def build(config: TrainConfig) -> Experiment:
@@ -110,9 +112,25 @@ def build(config: TrainConfig) -> Experiment:
         compile_policy=config.compile_policy,
     )
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    gate = None
+    if config.max_violation_prob is not None:
+        gate = DeploymentGate(
+            actor,
+            model,
+            task,
+            max_violation_prob=config.max_violation_prob,
+            horizon=config.horizon,
+            dtype=world_model.dtype,
+            sample_kwargs=world_model.sample_kwargs,
+        )
     collector = Collector(
         env,
-        WarmupPolicy(actor, env.action_spec, state, scale=config.random_action_scale),
+        WarmupPolicy(
+            actor if gate is None else gate,
+            env.action_spec,
+            state,
+            scale=config.random_action_scale,
+        ),
         frames_per_batch=1,
         total_frames=-1,
         trajs_per_batch=1,
@@ -133,6 +151,7 @@ def build(config: TrainConfig) -> Experiment:
         optimizer=optimizer,
         collector=collector,
         state=state,
+        gate=gate,
     )
 
 

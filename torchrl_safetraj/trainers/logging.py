@@ -25,7 +25,7 @@ from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 PROJECT = "torchrl-safetraj"
-_NOT_SCALARS = {"episode", "phase"}
+_NOT_SCALARS = {"episode", "phase", "deployed"}
 
 
 def make_logger(config: TrainConfig, run: RunDir) -> Logger:

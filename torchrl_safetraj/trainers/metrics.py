@@ -50,6 +50,8 @@ METRIC_COLUMNS = (
     "num_data",
     "goal_states",
     "selected_step",
+    "violation_bound",
+    "deployed",
 )
 #: the columns that describe the policy update before the episode (NaN after none).
 UPDATE_COLUMNS = METRIC_COLUMNS[METRIC_COLUMNS.index("expected_return") :]

@@ -48,7 +48,7 @@ from torchrl.checkpoint import Checkpoint
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 
-_TEXT_COLUMNS = {"phase"}
+_TEXT_COLUMNS = {"phase", "deployed"}
 _INT_COLUMNS = {"episode", "env_steps", "total_env_steps", "num_data"}
 _FILES = "files.json"  # inside a checkpoint: {relative path: [size, sha256]}
 

@@ -24,7 +24,8 @@ Trainer stage               here
                             :class:`~.schedules.RewardWidthSchedule`; a timed checkpoint
 ``post_steps``              the best policy loaded; ``UpdateWeights``: the collector gets it
 ``post_steps_log``          :class:`~.bookkeeping.PolicyEvaluation`: the update's stats, the new
-                            policy's real rollouts; the checkpoint after the episode
+                            policy's real rollouts; :class:`~.deployment.GateHook`: what the
+                            next episode runs; the checkpoint after the episode
 ==========================  ====================================================================
 
 After the last episode no update runs: the episode log asks the Trainer to stop.
@@ -90,6 +91,7 @@ RUN_HOOKS: tuple[Hook, ...] = (
     Hook("post_steps", "best_imagined_policy", "finish", "loads the best policy of the update"),
     Hook("post_steps", "update_weights", None, "the collector runs the policy loaded"),
     Hook("post_steps_log", "policy_evaluation", reason="the update's stats and evaluation"),
+    Hook("post_steps_log", "gate_hook", reason="certifies what the next episode runs"),
     Hook("post_steps_log", "update_progress", "finish", "the update is done"),
     Hook("post_steps_log", "checkpoints", "after_batch", "last: holds the episode and its update"),
     Hook("shutdown", "run", "_finish", "closes the display and the evaluation envs"),
@@ -105,6 +107,7 @@ CHECKPOINTED: tuple[str, ...] = (
     "explosion_guard",
     "best_imagined_policy",
     "update_progress",
+    "deployment_gate",
 )
 
 
