@@ -21,10 +21,18 @@ import yaml
 from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
+import torchrl_safetraj.cli as cli
 import torchrl_safetraj.trainers.loop as loop
-from torchrl_safetraj.cli import main, make_parser, prepare_train
+from torchrl_safetraj.cli import (
+    OPTION_GROUPS,
+    OTHER_GROUP,
+    main,
+    make_parser,
+    option_group,
+    prepare_train,
+)
 from torchrl_safetraj.safety import clopper_pearson_upper
-from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.config import TrainConfig, field_docs
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
 TINY = [
@@ -349,6 +357,44 @@ def test_help_lists_every_option(capsys):
     text = capsys.readouterr().out
     for name in TrainConfig.__dataclass_fields__:
         assert "--" + name.replace("_", "-") in text
+
+
+def _help_groups(command: str) -> dict[str, list[str]]:
+    """``{group title: [dest, ..]}`` of ``safetraj COMMAND --help``."""
+    commands = next(a for a in make_parser()._actions if a.dest == "command")
+    parser = commands.choices[command]
+    return {g.title: [a.dest for a in g._group_actions] for g in parser._action_groups}
+
+
+@pytest.mark.parametrize("command", ["train", "sweep"])
+def test_every_config_field_has_a_named_help_group(command):
+    """A new TrainConfig field must be given a group in cli.OPTION_GROUPS."""
+    groups = _help_groups(command)
+    assert list(groups) == ["positional arguments", "options", *OPTION_GROUPS, OTHER_GROUP]
+    assert groups[OTHER_GROUP] == [], (
+        f"add these fields to cli.OPTION_GROUPS: {groups[OTHER_GROUP]}"
+    )
+    renamed = {"seed": "seeds"} if command == "sweep" else {}  # the sweep's --seed is seeds
+    for name in TrainConfig.__dataclass_fields__:
+        assert renamed.get(name, name) in groups[option_group(name)], name
+    assert groups["task and recipe"][:2] == ["task", "recipe"]
+    assert "gp_max_iter" in groups["model"] and "reward_width_start" in groups["search"]
+    assert "checkpoint_interval" in groups["output"]
+    if command == "sweep":  # its own --safety, --seeds, --output-dir, ..., in the same groups
+        assert {"safety", "seeds"} <= set(groups["task and recipe"])
+        assert {"output_dir", "threads", "progress"} <= set(groups["output"])
+
+
+def test_a_field_without_a_group_lands_in_the_other_group(monkeypatch):
+    @dataclasses.dataclass
+    class Config(TrainConfig):
+        brand_new: int = 3  #: a field no one has grouped yet.
+
+    monkeypatch.setattr(cli, "TrainConfig", Config)
+    monkeypatch.setattr(cli, "field_docs", lambda: {**field_docs(), "brand_new": "new."})
+    assert option_group("brand_new") == OTHER_GROUP
+    assert _help_groups("train")[OTHER_GROUP] == ["brand_new"]
+    assert make_parser().parse_args(["train", "--brand-new", "4"]).brand_new == 4
 
 
 def test_help_gives_each_default_once():

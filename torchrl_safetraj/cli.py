@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fnmatch
 import logging
 import os
 import sys
@@ -54,6 +55,75 @@ _CHOICES = {
 }
 
 
+#: the groups of ``train --help`` (and ``sweep --help``), in order: each TrainConfig field's
+#: group is the first whose names (``fnmatch`` patterns) match it; a field none matches goes to
+#: :data:`OTHER_GROUP`, which tests/test_cli.py refuses, so a new field needs a group here.
+OPTION_GROUPS: dict[str, tuple[str, ...]] = {
+    "task and recipe": (
+        "task",
+        "recipe",
+        "ceiling",
+        "safety",
+        "seed",
+        "episodes",
+        "random_episodes",
+        "random_action_scale",
+        "horizon",
+    ),
+    "model": ("world_model", "num_features", "num_inducing", "gp_*", "dtype"),
+    "search": (
+        "num_paths",
+        "fixed_samples",
+        "path_pool",
+        "max_resample_attempts",
+        "skip_patience",
+        "min_kept_fraction",
+        "policy_steps",
+        "select_interval",
+        "lr",
+        "lr_decay",
+        "clip_norm",
+        "explosion_factor",
+        "fallback",
+        "gradient_decay",
+        "reward_width_*",
+        "num_centers",
+        "policy_lengthscale",
+        "init_weight_std",
+        "center_spread",
+        "fan_in_scaling",
+        "goal_feedback",
+        "compile_policy",
+    ),
+    "safety at deployment": ("max_violation_prob", "shield*", "certify*"),
+    "output": (
+        "output_dir",
+        "name",
+        "wandb",
+        "video",
+        "progress",
+        "logger",
+        "threads",
+        "checkpoint_interval",
+    ),
+}
+#: the group of a field :data:`OPTION_GROUPS` does not name.
+OTHER_GROUP = "other options"
+
+
+def option_group(name: str) -> str:
+    """The ``--help`` group of the TrainConfig field ``name`` (:data:`OPTION_GROUPS`).
+
+    Examples:
+        >>> option_group("gp_max_iter"), option_group("shield_horizon"), option_group("x")
+        ('model', 'safety at deployment', 'other options')
+    """
+    for title, patterns in OPTION_GROUPS.items():
+        if any(fnmatch.fnmatchcase(name, pattern) for pattern in patterns):
+            return title
+    return OTHER_GROUP
+
+
 class _Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are a single line (no usage dump)."""
 
@@ -87,7 +157,10 @@ def _recipe_default(name: str, recipes: dict[str, Recipe]) -> str:
     return ", ".join(f"{task} {value!r}" for task, value in values.items())
 
 
-def _add_config_options(parser: argparse.ArgumentParser) -> None:
+def _add_config_options(parser: argparse.ArgumentParser) -> dict[str, argparse._ArgumentGroup]:
+    """Adds an option per TrainConfig field to ``parser``, each in its :func:`option_group`
+    (argparse's help leaves out a group without options); returns the groups by title."""
+    groups = {title: parser.add_argument_group(title) for title in (*OPTION_GROUPS, OTHER_GROUP)}
     docs = field_docs()
     defaults = TrainConfig()
     recipes = {}
@@ -110,8 +183,9 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         help_text = f"{docs[field.name].rstrip('.')}{choices}"
         if "(default:" not in help_text:  # a field's doc may say its default itself
             help_text += f" (default: {shown})"
+        group = groups[option_group(field.name)]
         if field.type in ("bool", "bool | None"):
-            parser.add_argument(
+            group.add_argument(
                 flag,
                 action=argparse.BooleanOptionalAction,
                 default=argparse.SUPPRESS,
@@ -121,13 +195,14 @@ def _add_config_options(parser: argparse.ArgumentParser) -> None:
         convert = _type_of(field)
         if "None" in str(field.type):
             convert = _optional(convert)
-        parser.add_argument(
+        group.add_argument(
             flag,
             type=convert,
             default=argparse.SUPPRESS,
             metavar=field.name.upper(),
             help=help_text,
         )
+    return groups
 
 
 def _add_train(commands) -> None:
@@ -252,8 +327,8 @@ def _add_sweep(commands) -> None:
         "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
         conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
     )
-    _add_config_options(sweep)
-    sweep.add_argument(
+    groups = _add_config_options(sweep)  # the sweep's own options replace some, in their groups
+    groups["task and recipe"].add_argument(
         "--safety",
         nargs="+",
         choices=SAFETY_MODES,
@@ -262,7 +337,7 @@ def _add_sweep(commands) -> None:
         help=f"safety modes, one run per mode and seed; of {', '.join(SAFETY_MODES)} "
         "(default: all three)",
     )
-    sweep.add_argument(
+    groups["task and recipe"].add_argument(
         "--seeds",
         "--seed",
         nargs="+",
@@ -270,20 +345,20 @@ def _add_sweep(commands) -> None:
         metavar="SEEDS",
         help="seeds: ranges and lists such as 0-7, 0,3,5 or 0 1 2",
     )
-    sweep.add_argument(
+    groups["output"].add_argument(
         "--output-dir",
         required=True,
         metavar="DIR",
         help="the sweep folder: run folders, summary.csv and plots.png",
     )
-    sweep.add_argument(
+    groups["output"].add_argument(
         "--threads",
         type=int,
         default=argparse.SUPPRESS,
         metavar="THREADS",
         help="torch threads per run, and the CPUs its Ray task asks for (default: 1)",
     )
-    sweep.add_argument(
+    groups["output"].add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
         default=argparse.SUPPRESS,
@@ -577,6 +652,7 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
         raise ValueError(f"--output must be a .png file, got {output}.")
     RunDir.check_new(output.parent / ".safetraj-plot")  # writable, creates nothing
     for run in runs:
+        run.check_metrics_columns()  # another version's metrics.csv: one line, no plot
         if not run.read_metrics():
             raise ValueError(f"run folder {run.path} has no finished episode to plot yet.")
     from torchrl_safetraj.trainers.plots import plot_runs

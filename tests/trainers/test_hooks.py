@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torchrl.checkpoint import Checkpoint, CheckpointError
 
 from tests.conftest import LinearGP
 from tests.trainers.test_metrics import loss_out
@@ -51,6 +52,18 @@ def test_run_state_phases_and_round_trip():
     copy.load_state_dict(saved)
     assert (copy.episodes_done, copy.total_env_steps, copy.update) == (5, 123, {"model_fit_s": 0.5})
     assert copy.wall_time() >= saved["wall_time"]  # the clock continues from the saved time
+
+
+def test_a_run_state_of_another_version_is_refused_not_patched(tmp_path):
+    """An update saved under a column this version lacks (``gp_fit_s``, since renamed
+    ``model_fit_s``) fails the load, which RunCheckpoints.load reports as another version's."""
+    old = RunState(random_episodes=1, episodes=1)
+    old.update = {"gp_fit_s": 0.5, "num_data": 13}
+    Checkpoint(run_state=old).save(tmp_path / "checkpoint")
+    state = RunState(random_episodes=1, episodes=1)
+    with pytest.raises(CheckpointError, match=r"run_state.*\['gp_fit_s'\], which are not update"):
+        Checkpoint(run_state=state).load(tmp_path / "checkpoint")
+    assert (state.episodes_done, state.update) == (0, {})
 
 
 class _GradTrainer:
@@ -396,8 +409,10 @@ def test_last_safe_policy_keeps_safe_learned_episodes_only_and_round_trips():
     assert copy.restore_success() and torch.equal(copy.policy.weight, torch.ones(1, 2))
     assert copy.restore() and torch.equal(copy.policy.weight, torch.full((1, 2), 2.0))
     assert copy.succeeded_episode == 4
-    copy.load_state_dict({"saved": None, "succeeded": None, "succeeded_episode": None})
-    assert not copy.restore() and not copy.restore_success()
+    # a state without safe parameters (another version's) is refused, not loaded
+    with pytest.raises(ValueError, match="no parameters"):
+        copy.load_state_dict({"saved": None, "succeeded": None, "succeeded_episode": None})
+    assert copy.restore() and torch.equal(copy.policy.weight, torch.full((1, 2), 2.0))
 
 
 def test_guard_falls_back_once_when_the_update_kept_nothing():

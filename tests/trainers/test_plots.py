@@ -65,7 +65,7 @@ def test_plot_runs_draws_the_mean_rates_of_each_experiment(tmp_path, monkeypatch
     np.testing.assert_allclose(lines["cartpole-rejection: violation rate"], [nan, 0.05, 0.3])
 
 
-def test_episode_table_of_a_column_older_runs_lack_is_nan(tmp_path):
+def test_a_metrics_file_of_another_version_is_refused_not_plotted(tmp_path):
     run = make_run(tmp_path / "old", [0.0, 1.0], [0, 0])
     rows = run.read_metrics()
     run.metrics_path.unlink()  # rewrite metrics.csv without the rate columns
@@ -74,10 +74,9 @@ def test_episode_table_of_a_column_older_runs_lack_is_nan(tmp_path):
         writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    episodes, values = episode_table([run], "success_rate")
-    np.testing.assert_array_equal(episodes, [-1, 0])
-    assert np.isnan(values).all()
-    assert plot_runs([run], tmp_path / "old.png").exists()
+    with pytest.raises(ValueError, match=r"lacks the columns \['success_rate', 'violation_rate'\]"):
+        plot_runs([run], tmp_path / "old.png")
+    assert not (tmp_path / "old.png").exists()
 
 
 def test_plot_runs_refuses_runs_without_episodes(tmp_path):

@@ -80,13 +80,23 @@ class RunState(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Loads the counters; the saved update must hold update columns only.
+
+        Raises:
+            ValueError: if it holds another key (a checkpoint of another version, e.g. its
+                ``gp_fit_s``): the checkpoint load refuses it (``RunCheckpoints.load``).
+        """
+        update = dict(state_dict["update"])
+        unknown = sorted(set(update) - set(UPDATE_COLUMNS))
+        if unknown:
+            raise ValueError(
+                f"the saved update holds {unknown}, which are not update columns of this "
+                "version's metrics.csv"
+            )
         self.episodes_done = int(state_dict["episodes_done"])
         self.total_env_steps = int(state_dict["total_env_steps"])
         self.wall_time_before = float(state_dict["wall_time"])
         self.started = time.perf_counter()
-        update = dict(state_dict["update"])
-        if "gp_fit_s" in update:  # a checkpoint of a safetraj before --world-model
-            update["model_fit_s"] = update.pop("gp_fit_s")
         self.update = update
 
     def register(self, trainer: Trainer, name: str = "run_state") -> None:

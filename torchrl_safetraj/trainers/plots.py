@@ -32,11 +32,8 @@ from torchrl_safetraj.trainers.run_dir import RunDir  # noqa: E402
 
 def episode_table(runs: Sequence[RunDir], column: str) -> tuple[np.ndarray, np.ndarray]:
     """``(episodes (E,), values (R, E))`` of ``column`` over ``R`` runs, NaN where a run is
-    shorter or has no such column (older runs); episodes are the union of the runs' episode
-    indices."""
-    tables = [
-        {int(row["episode"]): row.get(column, np.nan) for row in run.read_metrics()} for run in runs
-    ]
+    shorter; episodes are the union of the runs' episode indices."""
+    tables = [{int(row["episode"]): row[column] for row in run.read_metrics()} for run in runs]
     episodes = np.array(sorted(set().union(*tables)), dtype=int)
     values = np.full((len(runs), len(episodes)), np.nan)
     for r, table in enumerate(tables):
@@ -58,10 +55,12 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     episode's closest approach to the constraint (``min_margin``), the smallest over runs.
 
     Raises:
-        ValueError: if no run has a finished episode yet.
+        ValueError: if no run has a finished episode yet, or a run's ``metrics.csv`` lacks
+            this version's columns (:meth:`~.run_dir.RunDir.check_metrics_columns`).
     """
     groups: dict[str, list[RunDir]] = defaultdict(list)
     for run in runs:
+        run.check_metrics_columns()
         if run.read_metrics():
             groups[run.read_config().experiment].append(run)
     if not groups:

@@ -50,7 +50,7 @@ class LastSafePolicy(TrainerHookBase):
 
     def __init__(self, policy: torch.nn.Module) -> None:
         self.policy = policy
-        self.saved: dict[str, torch.Tensor] | None = state_copy(policy)
+        self.saved: dict[str, torch.Tensor] = state_copy(policy)
         self.succeeded: dict[str, torch.Tensor] | None = None
         self.succeeded_episode: int | None = None  # the episode the succeeded policy ran
 
@@ -64,10 +64,8 @@ class LastSafePolicy(TrainerHookBase):
                 self.succeeded_episode = int(row["episode"])
 
     def restore(self) -> bool:
-        """Loads the last safe parameters into the policy; ``False`` if there are none (a
-        checkpoint of an older safetraj, written before any safe episode)."""
-        if self.saved is None:
-            return False
+        """Loads the last safe parameters into the policy; ``True`` (there always are some:
+        the built policy's), as :class:`UpdateGuard`'s ``fallback`` returns."""
         self.policy.load_state_dict(self.saved)
         return True
 
@@ -86,6 +84,14 @@ class LastSafePolicy(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Loads the kept parameters.
+
+        Raises:
+            ValueError: without safe parameters (a checkpoint of another version): the
+                checkpoint load refuses it (``RunCheckpoints.load``).
+        """
+        if state_dict["saved"] is None:
+            raise ValueError("the saved last safe policy has no parameters")
         self.saved = state_dict["saved"]
         self.succeeded = state_dict["succeeded"]
         self.succeeded_episode = state_dict["succeeded_episode"]
