@@ -55,7 +55,8 @@ def test_episode_metrics_of_a_held_upright_pole():
         "final_distance": pytest.approx(0.0, abs=1e-12),
         "min_margin": 0.5,  # the cart never left x = 0
         "env_steps": 12,
-    }  # no "interventions": no shield wrote "shield_intervened"
+        "interventions": 0,  # no shield wrote "shield_intervened"
+    }
     shielded = traj.clone().set("shield_intervened", torch.tensor([[True], [False]] * 6))
     assert episode_metrics(task, shielded)["interventions"] == 6
 

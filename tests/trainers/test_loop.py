@@ -642,3 +642,20 @@ def test_a_gated_run_runs_what_the_gate_deployed_and_records_it(tmp_path, eps, d
     assert torch.allclose(act.double(), brake, atol=1e-5) == (deployed == "backup")
     saved = RunDir.open(config.run_dir).read_metrics()
     assert [r["deployed"] for r in saved if r["phase"] == "policy"] == [deployed] * len(policy_rows)
+
+
+def test_a_shielded_run_brakes_exactly_where_the_shield_intervened(tmp_path):
+    config = tiny_config(tmp_path, shield=True, safety="none")
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    rows = session.train()
+    data = session.exp.replay_buffer[:]
+    first = rows[0]["env_steps"]
+    intervened = data["shield_intervened"][:, 0]
+    assert rows[0]["interventions"] == 0 and not intervened[:first].any()  # the warm-up
+    steps = [r["env_steps"] for r in rows]
+    counts = [int(part.sum()) for part in torch.split(intervened, steps)]
+    assert [r["interventions"] for r in rows] == counts
+    assert session.exp.shield.interventions == sum(counts) > 0  # it acted on this seed
+    obs, act = data["observation"], data["action"]
+    brake = session.exp.task.backup_action(obs.double())
+    assert bool(torch.isclose(act.double(), brake, atol=1e-5)[intervened].all())

@@ -59,6 +59,7 @@ def test_the_table_holds_the_order_the_search_needs():
         "post_steps_log": [
             "policy_evaluation.__call__",
             "gate_hook.__call__",  # after the evaluation: the gate decides on the new policy
+            "shield_refresh.__call__",
             "update_progress.finish",
             "checkpoints.after_batch",  # last: the checkpoint holds the whole batch
         ],
@@ -142,7 +143,7 @@ def test_a_table_naming_a_component_the_run_lacks_fails_at_once():
 def test_run_registers_the_table_in_order_and_leaves_out_what_its_config_turns_off(tmp_path):
     config = tiny_config(tmp_path, explosion_factor=0.0, select_interval=0)
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
-    off = {"explosion_guard", "best_imagined_policy", "gate_hook"}
+    off = {"explosion_guard", "best_imagined_policy", "gate_hook", "shield_refresh"}
     if session.reward_width is None:
         off.add("reward_width")
     expected = [(h.stage, h.component, h.method) for h in RUN_HOOKS if h.component not in off]

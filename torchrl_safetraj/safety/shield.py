@@ -241,6 +241,18 @@ class SafetyShield(TensorDictModuleBase):
         self.intervention_count.zero_()
         self.step_count.zero_()
 
+    def idle(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the shield's outputs of a step it did not decide on (another policy acted,
+        e.g. a random warm-up): not intervened, probability 0, shaped like the action's rows."""
+        keys = self.tensor_keys
+        action = tensordict.get(keys.action)
+        shape = (*action.shape[:-1], 1)
+        tensordict.set(keys.intervened, torch.zeros(shape, dtype=torch.bool, device=action.device))
+        dtype = self.world_model.dtype or action.dtype
+        return tensordict.set(
+            keys.violation_prob, torch.zeros(shape, dtype=dtype, device=action.device)
+        )
+
     def resample(self) -> None:
         """Draws ``M`` fresh paths of the model (its current fit) for the look-ahead."""
         self.world_model.resample(self.num_paths)

@@ -92,6 +92,7 @@ class TrainConfig:
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- safety at deployment ------------------------------------------------------------
     max_violation_prob: float | None = None  #: gate: a policy runs if its bound is at most this.
+    shield: bool = False  #: run the policy episodes behind a SafetyShield (docs/safety.md).
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
     name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
@@ -276,6 +277,7 @@ class TrainConfig:
             "gp_restart",
             "fallback",
             "fan_in_scaling",
+            "shield",
         ):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")

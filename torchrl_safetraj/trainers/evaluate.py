@@ -79,9 +79,9 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         ``holds_at_end`` (0/1: :meth:`Task.success` and :meth:`Task.holds_at_end` on the
         visited states ``x_0 .. x_T``), ``final_distance`` (``task.target_distance(x_T)``),
         ``min_margin`` (the smallest :meth:`Task.margin` over ``x_0 .. x_T``: how close the
-        episode came to the constraint, ``<= 0`` if it broke it), ``env_steps`` (``T``) and,
-        for an episode a :class:`~torchrl_safetraj.safety.SafetyShield` ran,
-        ``interventions`` (the steps it replaced the policy's action).
+        episode came to the constraint, ``<= 0`` if it broke it), ``env_steps`` (``T``) and
+        ``interventions`` (the steps a :class:`~torchrl_safetraj.safety.SafetyShield` replaced
+        the policy's action, its ``"shield_intervened"``; 0 without a shield).
 
     Examples:
         >>> from torchrl_safetraj.tasks import get_task
@@ -105,11 +105,7 @@ def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
         "final_distance": float(task.target_distance(states[-1])),
         "min_margin": float(task.margin(states).min()),
         "env_steps": int(episode.numel()),
-        **(
-            {"interventions": int(episode.get("shield_intervened").sum())}
-            if "shield_intervened" in episode.keys()
-            else {}
-        ),
+        "interventions": int(episode.get("shield_intervened", torch.zeros(())).sum()),
     }
 
 
@@ -233,7 +229,7 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
         fractions of episodes that succeed (``success_rate``), hold at the end
         (``holds_at_end_rate``) and violate (``violation_rate``), the number of violating
         episodes (``violations``), the smallest ``min_margin`` of any episode and the
-        shield's ``interventions`` summed (0 without a shield).
+        shield's ``interventions`` summed.
     """
     n = len(results)
 
@@ -250,7 +246,7 @@ def summarise(results: list[dict[str, float]]) -> dict[str, float]:
         "violation_rate": mean("violation"),
         "violations": int(sum(r["violation"] for r in results)),
         "min_margin": min(r["min_margin"] for r in results),
-        "interventions": int(sum(r.get("interventions", 0) for r in results)),
+        "interventions": int(sum(r["interventions"] for r in results)),
     }
 
 

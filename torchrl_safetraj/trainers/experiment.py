@@ -39,6 +39,7 @@ from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.modules.rbf import RBFPolicy
 from torchrl_safetraj.objectives.pilco import PILCOLoss
 from torchrl_safetraj.safety.gate import DeploymentGate
+from torchrl_safetraj.safety.shield import SafetyShield
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.bookkeeping import RunState
 from torchrl_safetraj.trainers.config import TrainConfig
@@ -67,6 +68,7 @@ class Experiment:
     collector: Collector
     state: RunState
     gate: DeploymentGate | None = None
+    shield: SafetyShield | None = None
 
 
 def build(config: TrainConfig) -> Experiment:
@@ -123,10 +125,16 @@ def build(config: TrainConfig) -> Experiment:
             dtype=world_model.dtype,
             sample_kwargs=world_model.sample_kwargs,
         )
+    deployed = actor if gate is None else gate
+    shield = None
+    if config.shield:
+        shield = SafetyShield(
+            deployed, model, task, dtype=world_model.dtype, sample_kwargs=world_model.sample_kwargs
+        )
     collector = Collector(
         env,
         WarmupPolicy(
-            actor if gate is None else gate,
+            deployed if shield is None else shield,
             env.action_spec,
             state,
             scale=config.random_action_scale,
@@ -152,6 +160,7 @@ def build(config: TrainConfig) -> Experiment:
         collector=collector,
         state=state,
         gate=gate,
+        shield=shield,
     )
 
 

@@ -21,7 +21,7 @@ from torchrl.trainers import ReplayBufferTrainer, Trainer, UpdateWeights
 from torchrl_safetraj.trainers.bookkeeping import EpisodeCheck, EpisodeLog, PolicyEvaluation
 from torchrl_safetraj.trainers.checkpoints import RunCheckpoints, UpdateProgress
 from torchrl_safetraj.trainers.config import TrainConfig
-from torchrl_safetraj.trainers.deployment import GateHook
+from torchrl_safetraj.trainers.deployment import GateHook, ShieldRefresh
 from torchrl_safetraj.trainers.evaluate import (
     EVAL_EPISODES,
     evaluate_policy,
@@ -221,6 +221,7 @@ class Run:
                 ),
                 "deployment_gate": exp.gate,
                 "gate_hook": None if exp.gate is None else GateHook(exp.gate, state),
+                "shield_refresh": None if exp.shield is None else ShieldRefresh(exp.shield, state),
             },
             # named after the kind ("gp", "ensemble"): the checkpoint says which model it holds
             names={"model": config.world_model},

@@ -27,6 +27,7 @@ METRIC_COLUMNS = (
     "final_distance",
     "min_margin",
     "env_steps",
+    "interventions",
     "total_env_steps",
     "wall_time_s",
     "expected_return",

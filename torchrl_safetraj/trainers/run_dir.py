@@ -49,7 +49,7 @@ from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
 
 _TEXT_COLUMNS = {"phase", "deployed"}
-_INT_COLUMNS = {"episode", "env_steps", "total_env_steps", "num_data"}
+_INT_COLUMNS = {"episode", "env_steps", "interventions", "total_env_steps", "num_data"}
 _FILES = "files.json"  # inside a checkpoint: {relative path: [size, sha256]}
 
 

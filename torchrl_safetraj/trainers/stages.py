@@ -25,7 +25,8 @@ Trainer stage               here
 ``post_steps``              the best policy loaded; ``UpdateWeights``: the collector gets it
 ``post_steps_log``          :class:`~.bookkeeping.PolicyEvaluation`: the update's stats, the new
                             policy's real rollouts; :class:`~.deployment.GateHook`: what the
-                            next episode runs; the checkpoint after the episode
+                            next episode runs; :class:`~.deployment.ShieldRefresh`: the
+                            shield's paths; the checkpoint after the episode
 ==========================  ====================================================================
 
 After the last episode no update runs: the episode log asks the Trainer to stop.
@@ -92,6 +93,7 @@ RUN_HOOKS: tuple[Hook, ...] = (
     Hook("post_steps", "update_weights", None, "the collector runs the policy loaded"),
     Hook("post_steps_log", "policy_evaluation", reason="the update's stats and evaluation"),
     Hook("post_steps_log", "gate_hook", reason="certifies what the next episode runs"),
+    Hook("post_steps_log", "shield_refresh", reason="the shield's paths of the refitted model"),
     Hook("post_steps_log", "update_progress", "finish", "the update is done"),
     Hook("post_steps_log", "checkpoints", "after_batch", "last: holds the episode and its update"),
     Hook("shutdown", "run", "_finish", "closes the display and the evaluation envs"),

@@ -26,6 +26,10 @@ class WarmupPolicy(TensorDictModuleBase):
     Keyword Args:
         scale: in ``(0, 1]``: the random actions are uniform over this fraction of the action
             range, around its middle (``1``: the whole range).
+
+    An ``actor`` with an ``idle(tensordict)`` method (a
+    :class:`~torchrl_safetraj.safety.SafetyShield`) writes its other outputs for the random
+    steps too, so every episode carries the same keys.
     """
 
     def __init__(
@@ -39,6 +43,7 @@ class WarmupPolicy(TensorDictModuleBase):
         self.state = state
         self.scale = scale
         self.middle = (action_spec.space.low + action_spec.space.high) / 2
+        self.idle = getattr(actor, "idle", None)
         self.in_keys = actor.in_keys
         self.out_keys = actor.out_keys
 
@@ -47,7 +52,8 @@ class WarmupPolicy(TensorDictModuleBase):
             action = self.action_spec.rand()
             if self.scale != 1.0:  # a constant of the run: the whole range draws as it did
                 action = self.middle + self.scale * (action - self.middle)
-            return tensordict.set(self.out_keys[0], action)
+            tensordict.set(self.out_keys[0], action)
+            return tensordict if self.idle is None else self.idle(tensordict)
         return self.actor(tensordict)
 
 
