@@ -35,9 +35,9 @@ class LastSafePolicy(TrainerHookBase):
     showed to be safe (:class:`UpdateGuard`'s ``fallback``, :meth:`restore`). Until a learned
     policy has run a safe episode, that is the policy as it was built, which must itself be
     safe (both tasks' initial policies act zero: the cart-pole's zero force, the Panda's zero
-    joint residuals): a run whose first learned policy violated otherwise skipped every later
-    update, the model rejecting that policy from every start (measured: 8 of 8 episodes
-    violating, docs/notes/2026-12-22-gp-restart.md).
+    joint residuals): otherwise a run whose first learned policy violated skips every later
+    update, the model rejecting that policy from every start
+    (docs/notes/2026-12-22-gp-restart.md).
 
     :meth:`restore_success` is :class:`ExplosionGuard`'s fall-back: the last learned policy
     whose real episode succeeded without violation (before any, the last safe one).
@@ -106,7 +106,8 @@ class UpdateGuard(TrainerHookBase):
     The rejection estimator averages the kept trajectories only, so nothing in it stops an
     Adam step from moving the policy to parameters whose rollouts (re-draws included) keep
     none; from there no gradient exists, and without these rules the rest of the update and
-    every later one are skipped (measured on the cart-pole: docs/train.md). Three rules:
+    every later one are skipped
+    (docs/notes/2026-12-cartpole-study.md#the-two-safeguards-and-what-they-did). Three rules:
 
     - **Undo** (after each step, ``post_optim``): a step whose rollout kept no trajectory, or
       fewer than a fraction ``min_kept_fraction`` of them, is undone: the parameters go back
