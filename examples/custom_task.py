@@ -4,7 +4,7 @@ A task is data plus three torch functions (reward distance, penalty, violation),
 env that takes the task as its ``task`` keyword, and a recipe of training defaults. Train it
 from the folder of this file (docs/tasks.md#writing-a-task):
 
-    safetraj train --task custom_task:make_pendulum_task --episodes 6
+    safetraj train --task custom_task:make_pendulum_task
 
 The state is Pendulum-v1's own ``[theta, theta_dot]`` (``theta = 0`` upright, not wrapped); a
 swing-up must pass the bottom at about 4.7 rad/s or more, so the limit of 6 rad/s binds a
@@ -41,6 +41,23 @@ def violation(x):
     return x[..., 1:2].abs() >= MAX_SPEED
 
 
+#: the search of the cart-pole's recipe: common random numbers, a wide reward at first, the best
+#: policy of each update; a narrow reward from hanging gives no gradient to swing up with
+RECIPE = BASE.derive(
+    "default",
+    description="the Pendulum-v1 swing-up under a speed limit",
+    episodes=8,
+    num_paths=128,
+    fixed_samples=True,
+    policy_steps=300,
+    lr=0.03,
+    reward_width_start=2.0,
+    select_interval=20,
+    min_kept_fraction=0.4,
+    policy_lengthscale=0.5,
+)
+
+
 def make_pendulum_task() -> Task:
     return Task(
         name="pendulum",
@@ -65,9 +82,7 @@ def make_pendulum_task() -> Task:
         feature_dim=3,
         operating_std=torch.tensor([math.pi, 3.0]),
         env_id="SafePendulumSwingUp-v0",
-        recipes={
-            "default": BASE.derive("default", description="pendulum", episodes=6, num_paths=64)
-        },
+        recipes={"default": RECIPE},
     )
 
 

@@ -58,7 +58,7 @@ def test_safetraj_trains_and_evaluates_the_task(on_path, tmp_path, capsys):
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [row["phase"] for row in rows] == ["random", "policy", "policy"]
     assert all(math.isfinite(float(row["return"])) for row in rows)
-    assert "episodes: 6" not in (run / "config.yaml").read_text()  # --episodes won
+    assert "episodes: 2" in (run / "config.yaml").read_text()  # --episodes beat the recipe
     assert "recipe: default" in (run / "config.yaml").read_text()
     assert main(["evaluate", str(run), "--episodes", "2"]) == 0
     assert "success" in capsys.readouterr().out
