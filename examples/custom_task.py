@@ -74,6 +74,7 @@ def make_pendulum_task() -> Task:
         penalty_fn=penalty,
         violation_fn=violation,
         margin_fn=lambda x: MAX_SPEED - x[..., 1:2].abs(),
+        backup_action_fn=lambda x: -x[..., 1:2],  # a shield's fall-back: brake the swing
         success_tolerance=0.2,
         success_steps=5,
         features_fn=lambda x: torch.cat(
