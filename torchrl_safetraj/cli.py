@@ -531,19 +531,16 @@ def _evaluate(args: argparse.Namespace) -> Callable[[], int]:
 
 def _shield(args: argparse.Namespace, config, run: RunDir, task, actor):
     """The run's actor behind a :class:`SafetyShield` on the run's last model."""
-    from torchrl_safetraj.safety import SafetyShield
-    from torchrl_safetraj.trainers.experiment import load_model
+    from torchrl_safetraj.trainers.experiment import load_model, make_shield
 
-    model, world_model = load_model(config, run)
-    return SafetyShield(
+    _, world_model = load_model(config, run)
+    return make_shield(
         actor,
-        model,
+        world_model,
         task,
         horizon=args.shield_horizon,
         num_paths=args.shield_paths,
         threshold=args.shield_threshold,
-        dtype=world_model.dtype,
-        sample_kwargs=world_model.sample_kwargs,
     )
 
 

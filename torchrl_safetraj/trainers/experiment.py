@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -126,11 +126,7 @@ def build(config: TrainConfig) -> Experiment:
             sample_kwargs=world_model.sample_kwargs,
         )
     deployed = actor if gate is None else gate
-    shield = None
-    if config.shield:
-        shield = SafetyShield(
-            deployed, model, task, dtype=world_model.dtype, sample_kwargs=world_model.sample_kwargs
-        )
+    shield = make_shield(deployed, world_model, task) if config.shield else None
     collector = Collector(
         env,
         WarmupPolicy(
@@ -161,6 +157,22 @@ def build(config: TrainConfig) -> Experiment:
         state=state,
         gate=gate,
         shield=shield,
+    )
+
+
+def make_shield(
+    policy: TensorDictModuleBase, world_model: PathwiseWorldModel, task: Task, **options
+) -> SafetyShield:
+    """``policy`` behind a :class:`SafetyShield` on ``world_model``'s dynamics model (its
+    dtype and path options); ``options`` are the shield's (``horizon``, ``num_paths``,
+    ``threshold``)."""
+    return SafetyShield(
+        policy,
+        world_model.model,
+        task,
+        dtype=world_model.dtype,
+        sample_kwargs=world_model.sample_kwargs,
+        **options,
     )
 
 
