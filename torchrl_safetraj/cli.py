@@ -26,10 +26,10 @@ from torchrl_safetraj._extras import MissingExtraError, require_app
 
 require_app()  # without the [app] extra: one line naming it (SystemExit), not a traceback
 
+from torchrl_safetraj.modules.rbf import CENTER_SPREADS  # noqa: E402
 from torchrl_safetraj.tasks import TASKS, Recipe, get_task  # noqa: E402
 from torchrl_safetraj.trainers import setup, sweep  # noqa: E402
 from torchrl_safetraj.trainers.config import (  # noqa: E402
-    CENTER_SPREADS,
     DTYPES,
     GP_MEANS,
     LOGGERS,

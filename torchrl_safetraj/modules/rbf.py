@@ -54,6 +54,9 @@ _INIT_LENGTHSCALE = 1.0
 #: initial weight std: with the fan-in scaling, about that of the initial sum
 #: (docs/notes/2026-12-cartpole-study.md#scaling-the-rbf-sum-the-variants-tried).
 _INIT_WEIGHT_STD = 0.3
+#: where :meth:`RBFPolicy.for_task` draws the centres: the task's ``operating_std`` or its
+#: ``init_std`` (PILCO's ``p(x_0)``).
+CENTER_SPREADS = ("operating", "initial")
 #: slope of ``saturate`` at 0: ``(9 + 3) / 8``.
 _SATURATION_SLOPE = 1.5
 
@@ -235,7 +238,7 @@ class RBFPolicy(nn.Module):
 
         num_centers = pick(num_centers, "num_centers")
         center_spread = pick(center_spread, "center_spread")
-        spreads = {"operating": task.operating_std, "initial": task.init_std}
+        spreads = dict(zip(CENTER_SPREADS, (task.operating_std, task.init_std), strict=True))
         if center_spread not in spreads:
             raise ValueError(
                 f"RBFPolicy.for_task: center_spread must be one of {', '.join(spreads)}, got "

@@ -10,11 +10,10 @@ from torchrl_safetraj.safety.certificate import (
     SafetyCertificate,
     clopper_pearson_upper,
 )
-from torchrl_safetraj.safety.gate import DEPLOYED, DeploymentGate, GateDecision
+from torchrl_safetraj.safety.gate import DeploymentGate, GateDecision
 from torchrl_safetraj.safety.shield import SafetyShield
 
 __all__ = [
-    "DEPLOYED",
     "MARGIN_QUANTILES",
     "Certificate",
     "DeploymentGate",

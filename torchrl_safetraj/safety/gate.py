@@ -33,9 +33,6 @@ from torch import nn
 from torchrl_safetraj.safety.certificate import Certificate, SafetyCertificate
 from torchrl_safetraj.tasks.base import Task
 
-#: what a gated episode can run, in the order the gate prefers them.
-DEPLOYED = ("learned", "certified", "backup")
-
 
 @dataclass(frozen=True)
 class GateDecision:
@@ -162,4 +159,4 @@ class DeploymentGate(nn.Module):
         self.has_certified, self.deployed = state["has_certified"], state["deployed"]
 
 
-__all__ = ["DEPLOYED", "DeploymentGate", "GateDecision"]
+__all__ = ["DeploymentGate", "GateDecision"]

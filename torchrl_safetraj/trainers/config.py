@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
+from torchrl_safetraj.modules.rbf import CENTER_SPREADS
 from torchrl_safetraj.tasks import BASE, Task, get_task
 
 SAFETY_MODES = ("rejection", "penalty", "none")
@@ -29,7 +30,6 @@ GP_MEANS = ("zero", "linear")
 RECIPE_FIELDS: tuple[str, ...] = tuple(BASE)
 #: Recipe options whose ``None`` is a value of its own (off), not "unset".
 NONE_MEANS_OFF = ("reward_width_start", "reward_width_updates")
-CENTER_SPREADS = ("operating", "initial")
 
 
 @dataclass
@@ -347,7 +347,6 @@ def _integer(name: str, value: Any, minimum: int) -> None:
 
 
 __all__ = [
-    "CENTER_SPREADS",
     "DTYPES",
     "GP_MEANS",
     "LOGGERS",
