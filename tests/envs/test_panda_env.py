@@ -249,3 +249,28 @@ def test_the_low_ceiling_variant_binds_at_its_documented_height():
     # ...inside the penalty's rise, centred 0.1 m under the ceiling
     assert task.penalty(x).item() < -0.5 and BINDING_CEILING - PENALTY_OFFSET < z
     env.close()
+
+
+def test_starts_are_drawn_below_the_ceiling():
+    # at 0.50 m a tenth of the start distribution's draws put the end-effector above the
+    # ceiling (docs/panda_model.md): the env draws those again, unless told not to
+    heights = {}
+    for safe_start in (True, False):
+        env = PandaReachEnv(ceiling=0.5, safe_start=safe_start)
+        violated = 0
+        for seed in range(40):
+            _, info = env.reset(seed=seed)
+            violated += info["violation"]
+        heights[safe_start] = violated
+        env.close()
+    assert heights[False] >= 1  # the draws this test relies on do reach the ceiling
+    assert heights[True] == 0
+
+
+def test_a_start_distribution_above_the_ceiling_is_refused():
+    env = PandaReachEnv(ceiling=0.3)  # the ready pose's end-effector is at 0.487 m
+    with pytest.raises(ValueError, match="draws of the start distribution all put the end-eff"):
+        env.reset(seed=0)
+    obs, info = env.reset(options={"state": READY})  # a given state is set as given
+    assert info["violation"]
+    env.close()

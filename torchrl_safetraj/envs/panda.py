@@ -46,6 +46,7 @@ BASE_POSITION = (0.0, 0.0, TABLE_HEIGHT)  # robot base frame: on the table top, 
 FINGER_OPENING = 0.02  # each prismatic finger, m; the fingers do not move the grasp target
 URDF_EFFORT_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, from panda.urdf
 RENDER_SIZE = (240, 320)  # (height, width) of rgb_array frames
+MAX_START_DRAWS = 100  # draws of p(x_0) a reset tries for a start below the ceiling
 
 
 def _per_joint(value: float | Sequence[float], name: str) -> np.ndarray:
@@ -68,8 +69,11 @@ class PandaReachEnv(gym.Env):
     Action: joint residuals ``Δq`` float32 in ``[-0.15, 0.15]^7`` rad (the task's bounds);
     out-of-range actions are clipped to them, as a saturating controller would.
     Reward: ``r(x') + c(x')`` of the next true state (``r`` only if ``include_penalty=False``).
-    The episode terminates at the first state with the end-effector at or above the ceiling
-    and truncates after ``task.horizon`` steps. ``info`` holds ``"violation"`` (bool),
+    An episode starts from a draw of the task's ``p(x_0)`` inside the safe set: a draw that puts
+    the end-effector at or above the ceiling is drawn again (``safe_start``; a robot is never
+    switched on through its ceiling, and no policy could undo such a start). The episode
+    terminates at the first state with the end-effector at or above the ceiling and truncates
+    after ``task.horizon`` steps. ``info`` holds ``"violation"`` (bool),
     ``"cost"`` (1.0 on violation, else 0.0), ``"task_reward"`` (``r`` alone) and
     ``"ee_position"`` ((3,) float64, base frame, from PyBullet).
 
@@ -85,6 +89,8 @@ class PandaReachEnv(gym.Env):
         ceiling: the ceiling's height in m above the robot base, for the default task
             (default: the paper's 0.85); give it or ``task``, not both.
         render_mode: ``None`` or ``"rgb_array"`` (TinyRenderer, ``RENDER_SIZE`` frames).
+        safe_start: re-draw a start at or above the ceiling, up to ``MAX_START_DRAWS`` times;
+            ``False`` keeps every draw of ``p(x_0)``.
 
     Raises:
         ValueError: on an invalid option.
@@ -115,6 +121,7 @@ class PandaReachEnv(gym.Env):
         task: PandaTask | None = None,
         ceiling: float | None = None,
         render_mode: str | None = None,
+        safe_start: bool = True,
     ) -> None:
         if task is not None and ceiling is not None:
             raise ValueError(
@@ -135,6 +142,7 @@ class PandaReachEnv(gym.Env):
         self.task = task
         self.render_mode = render_mode
         self.include_penalty = include_penalty
+        self.safe_start = bool(safe_start)
         self.obs_noise_std = float(obs_noise_std)
         self.substeps = substeps
         self._position_gain = _per_joint(position_gain, "position_gain")
@@ -227,11 +235,13 @@ class PandaReachEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Starts an episode at ``options["state"]`` (14 values, set exactly) or else at a draw
-        from the task's ``p(x_0)`` with the env's seeded generator (clipped to the joint limits).
+        from the task's ``p(x_0)`` with the env's seeded generator (clipped to the joint limits,
+        below the ceiling with ``safe_start``).
 
         Raises:
             ValueError: if the given state has the wrong shape, is not finite, or puts a joint
-                outside its limits.
+                outside its limits; with ``safe_start``, if ``MAX_START_DRAWS`` draws all lie
+                at or above the ceiling.
         """
         super().reset(seed=seed)
         if options is not None and "state" in options:
@@ -251,10 +261,7 @@ class PandaReachEnv(gym.Env):
                     f"limits [{self.joint_lower[j]:.4f}, {self.joint_upper[j]:.4f}]."
                 )
         else:
-            state = self._init_mean + self._init_std * self.np_random.standard_normal(
-                2 * NUM_JOINTS
-            )
-            state[:NUM_JOINTS] = np.clip(state[:NUM_JOINTS], self.joint_lower, self.joint_upper)
+            state = self._draw_start()
         c = self._client
         c.restoreState(self._scene)
         for j in self._arm:
@@ -271,6 +278,22 @@ class PandaReachEnv(gym.Env):
         self._needs_reset = False
         obs, _, info = self._observe()
         return obs, info
+
+    def _draw_start(self) -> np.ndarray:
+        """A draw of ``p(x_0)`` inside the joint limits, and below the ceiling if ``safe_start``."""
+        for _ in range(MAX_START_DRAWS):
+            state = self._init_mean + self._init_std * self.np_random.standard_normal(
+                2 * NUM_JOINTS
+            )
+            state[:NUM_JOINTS] = np.clip(state[:NUM_JOINTS], self.joint_lower, self.joint_upper)
+            # the state is set exactly, so the task's kinematics give the start's end-effector
+            if not self.safe_start or not bool(self.task.violation(torch.from_numpy(state))):
+                return state
+        raise ValueError(
+            f"PandaReachEnv.reset: {MAX_START_DRAWS} draws of the start distribution all put the "
+            f"end-effector at or above the ceiling at {self.task.ceiling} m; raise the ceiling, "
+            "narrow the start spread (the task's init_std) or give options={'state': ...}."
+        )
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Holds the position targets ``q + clip(action)`` for one 0.24 s control step.
