@@ -23,7 +23,12 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from torchrl_safetraj.models import GPDynamics
-from torchrl_safetraj.models.gp import _standardisation
+from torchrl_safetraj.models._fit_strategy import (
+    Standardisation,
+    default_hyperparameters,
+    initial_inducing,
+)
+from torchrl_safetraj.models.base import column_statistics
 
 
 def transitions(data: TensorDictBase) -> tuple[Tensor, Tensor]:
@@ -67,13 +72,21 @@ def previous_fit(data: TensorDictBase, obs_dim: int, action_dim: int, **kwargs) 
     """
     gp = GPDynamics(obs_dim, action_dim, **kwargs)
     inputs, targets = gp._training_pairs(data)
-    stats = _standardisation(inputs, targets, center_targets=gp.center_targets)
+    stats = Standardisation(
+        *column_statistics(inputs), *column_statistics(targets, center=gp.center_targets)
+    )
     x = ((inputs - stats[0]) / stats[1]).expand(obs_dim, *inputs.shape)
     y = ((targets - stats[2]) / stats[3]).T.contiguous()
-    covar, likelihood = (m.to(gp.dtype) for m in gp._initial_hyperparameters())
+    defaults = default_hyperparameters(
+        obs_dim,
+        obs_dim + action_dim,
+        min_lengthscale=gp.min_lengthscale,
+        noise_floor=gp.noise_floor,
+    )
+    covar, likelihood = (m.to(gp.dtype) for m in defaults)
     kernel = covar
     if gp.num_inducing is not None:
-        inducing = gp._initial_inducing((inputs - stats[0]) / stats[1])
+        inducing = initial_inducing((inputs - stats[0]) / stats[1], obs_dim, gp.num_inducing)
         kernel = gpytorch.kernels.InducingPointKernel(covar, inducing, likelihood)
     model = _BatchGP(x, y, likelihood, kernel)
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)

@@ -42,7 +42,9 @@ from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_safetraj.models import GPDynamics
-from torchrl_safetraj.models.gp import _linear, _raw, _standardisation
+from torchrl_safetraj.models._fit_strategy import Standardisation, warm_start
+from torchrl_safetraj.models.base import column_statistics
+from torchrl_safetraj.models.gp import _linear
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks.base import Task
 from torchrl_safetraj.trainers.config import TrainConfig
@@ -72,11 +74,13 @@ def output_report(gp: GPDynamics, reference: GPDynamics, data) -> list[tuple[flo
     on ``reference``'s standardisation of ``data``, so that two fits compare."""
     inputs, targets = reference._training_pairs(data)
     residuals = targets - _linear(inputs, reference.mean_weight, reference.mean_bias)
-    stats = _standardisation(inputs, residuals, center_targets=reference.center_targets)
+    stats = Standardisation(
+        *column_statistics(inputs), *column_statistics(residuals, center=reference.center_targets)
+    )
     x = (inputs - stats[0]) / stats[1]
     y = ((residuals - stats[2]) / stats[3]).T.contiguous()
-    covar, likelihood, _ = gp._warm_start(*stats)  # gp's hyper-parameters in these units
-    losses = reference._output_losses(x, y, _raw(covar, likelihood), None)
+    raw, _ = warm_start(gp._previous_fit(), stats)  # gp's hyper-parameters in these units
+    losses = reference._staged_fit().output_losses(x, y, raw, None)
     shortest = (gp.lengthscale / gp.input_std).min(-1).values
     return [
         (float(s), float(ls), float(loss))

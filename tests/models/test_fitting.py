@@ -8,10 +8,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import torchrl_safetraj.models.gp as gp_module
+import torchrl_safetraj.models._fit_strategy as fit_strategy
 from torchrl_safetraj.models import GPDynamics
+from torchrl_safetraj.models._fit_strategy import default_hyperparameters, raw_hyperparameters
 from torchrl_safetraj.models._fitting import exact_objective, sparse_objective
-from torchrl_safetraj.models.gp import _raw
+from torchrl_safetraj.models.base import column_statistics
 
 from .conftest import toy_transitions
 
@@ -20,8 +21,9 @@ def _gpytorch_loss(raw, x, y, inducing=None):
     """gpytorch's loss for the same raw hyper-parameters: a batch [D] ExactGP, the summed
     per-datum negative ExactMarginalLogLikelihood (with InducingPointKernel if ``inducing``)."""
     num_out = y.shape[0]
-    gp = GPDynamics(num_out, x.shape[-1] - num_out)
-    covar, likelihood = gp._initial_hyperparameters()
+    covar, likelihood = default_hyperparameters(
+        num_out, x.shape[-1], min_lengthscale=0.1, noise_floor=1e-4
+    )
     covar.base_kernel.raw_lengthscale.data = raw[:, None, :-2].clone()
     covar.raw_outputscale.data = raw[:, -2].clone()
     likelihood.noise_covar.raw_noise.data = raw[:, -1:].clone()
@@ -94,7 +96,7 @@ def test_exact_objective_is_infinite_where_the_kernel_is_not_positive_definite()
 def _stage_sizes(monkeypatch):
     """Records the number of data points of each L-BFGS stage (a spy on the real minimise)."""
     sizes = []
-    real = gp_module.minimise
+    real = fit_strategy.minimise
 
     def spy(objective, params, **kwargs):
         spy.num_data = dict(
@@ -103,7 +105,7 @@ def _stage_sizes(monkeypatch):
         sizes.append((spy.num_data, kwargs["max_iter"]))
         return real(objective, params, **kwargs)
 
-    monkeypatch.setattr(gp_module, "minimise", spy)
+    monkeypatch.setattr(fit_strategy, "minimise", spy)
     return sizes
 
 
@@ -136,7 +138,7 @@ def test_each_output_is_fitted_on_its_own(num_inducing):
     for d in (data, noisy):
         torch.manual_seed(0)
         gp = GPDynamics(2, 1, num_inducing=num_inducing, fit_subset_size=50, max_iter=30)
-        fits.append(_raw(gp.fit(d).covar_module, gp.likelihood))
+        fits.append(raw_hyperparameters(gp.fit(d).covar_module, gp.likelihood))
     assert torch.equal(fits[0][0], fits[1][0])
     assert not torch.allclose(fits[0][1], fits[1][1])
 
@@ -151,12 +153,13 @@ def test_refine_iter_improves_the_subset_fit():
     refined = GPDynamics(2, 1, fit_subset_size=40).fit(data)
     torch.manual_seed(0)
     subset_only = GPDynamics(2, 1, fit_subset_size=40, refine_iter=1, fit_tolerance=1e9).fit(data)
-    stats = gp_module._standardisation(inputs, targets, center_targets=False)
-    x = (inputs - stats[0]) / stats[1]
-    y = ((targets - stats[2]) / stats[3]).T
+    x_mean, x_std = column_statistics(inputs)
+    y_shift, y_scale = column_statistics(targets, center=False)
+    x = (inputs - x_mean) / x_std
+    y = ((targets - y_shift) / y_scale).T
     objective = exact_objective(x, y, lengthscale_floor=0.1, noise_floor=1e-4)
-    full = objective(_raw(refined.covar_module, refined.likelihood))[0]
-    sub = objective(_raw(subset_only.covar_module, subset_only.likelihood))[0]
+    full = objective(raw_hyperparameters(refined.covar_module, refined.likelihood))[0]
+    sub = objective(raw_hyperparameters(subset_only.covar_module, subset_only.likelihood))[0]
     assert full < sub - 1e-3, (full, sub)
 
 

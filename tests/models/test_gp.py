@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_safetraj.models import GPDynamics
-from torchrl_safetraj.models.gp import _raw
+from torchrl_safetraj.models._fit_strategy import raw_hyperparameters
 
 from .conftest import toy_transitions
 
@@ -272,7 +272,8 @@ def test_refit_keeps_the_better_start_of_every_output():
         gp.fit(clean)
         x = (gp.train_inputs - gp.input_mean) / gp.input_std
         y = ((gp.train_targets - gp.target_mean) / gp.target_std).T
-        losses[name] = gp._output_losses(x, y, _raw(gp.covar_module, gp.likelihood), None)
+        raw = raw_hyperparameters(gp.covar_module, gp.likelihood)
+        losses[name] = gp._staged_fit().output_losses(x, y, raw, None)
     best = torch.minimum(losses["warm"], losses["cold"])
     assert torch.allclose(losses["both"], best, atol=1e-6), losses
     assert (losses["warm"] - losses["cold"]).abs().max() > 0.1  # the starts differ

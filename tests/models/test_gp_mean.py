@@ -50,8 +50,9 @@ def test_linear_mean_recovers_a_linear_system():
     mean, var = gp.predict(obs, act)
     exact = torch.cat([obs, act], -1) @ a.T + c
     torch.testing.assert_close(mean, exact, rtol=0, atol=1e-6)
-    # the residual GP models (almost) nothing: it is scaled to the residuals
-    assert gp.target_std.max() < 1e-6 * exact.abs().max()
+    # the residual GP models (almost) nothing; residuals below sqrt(eps) (here about 1e-12)
+    # count as constant: centred, not scaled (base.column_statistics)
+    assert torch.equal(gp.target_std, torch.ones(3, dtype=torch.float64))
     assert var.max() < 1e-12
 
 

@@ -142,4 +142,88 @@ def transition_pairs(
     return inputs, values[NEXT_OBSERVATION] - values["observation"]
 
 
-__all__ = ["DynamicsModel", "SamplePaths", "module_dtype", "transition_pairs"]
+def model_inputs(
+    observation: Tensor,
+    action: Tensor,
+    *,
+    obs_dim: int,
+    action_dim: int,
+    dtype: torch.dtype,
+    owner: str,
+) -> Tensor:
+    """A model's input ``z = (x, u)``: observation and action checked and concatenated.
+
+    Args:
+        observation: ``(*batch, D)`` with ``D = obs_dim``.
+        action: ``(*batch, U)`` with ``U = action_dim``, the same batch shape.
+        obs_dim: ``D``.
+        action_dim: ``U``.
+        dtype: dtype of the result.
+        owner: the model's name, which starts every error message.
+
+    Returns:
+        ``(*batch, D + U)`` in ``dtype``; differentiable in both inputs.
+
+    Raises:
+        ValueError: on a wrong last dimension, or batch shapes that differ.
+
+    Examples:
+        >>> model_inputs(torch.zeros(4, 2), torch.ones(4, 1), obs_dim=2, action_dim=1,
+        ...              dtype=torch.float64, owner="demo").shape
+        torch.Size([4, 3])
+        >>> model_inputs(torch.zeros(4, 2), torch.ones(5, 1), obs_dim=2, action_dim=1,
+        ...              dtype=torch.float64, owner="demo")
+        Traceback (most recent call last):
+        ...
+        ValueError: demo: observation and action batch shapes differ: (4,) vs (5,).
+    """
+    if observation.shape[-1:] != (obs_dim,) or action.shape[-1:] != (action_dim,):
+        raise ValueError(
+            f"{owner}: observation must be (*batch, {obs_dim}) and action (*batch, "
+            f"{action_dim}), got {tuple(observation.shape)} and {tuple(action.shape)}."
+        )
+    if observation.shape[:-1] != action.shape[:-1]:
+        raise ValueError(
+            f"{owner}: observation and action batch shapes differ: "
+            f"{tuple(observation.shape[:-1])} vs {tuple(action.shape[:-1])}."
+        )
+    return torch.cat([observation, action], dim=-1).to(dtype)
+
+
+def column_statistics(values: Tensor, *, center: bool = True) -> tuple[Tensor, Tensor]:
+    """Per-column shift and scale that standardise ``values``: ``(values - shift) / scale``.
+
+    A column whose scale is at most ``sqrt(eps)`` of the dtype (a constant column, e.g. an
+    unused action) gets scale ``1``: it is centred, not scaled.
+
+    Args:
+        values: ``(N, C)``, ``N >= 2`` when centring.
+        center: ``True``: the column means and unbiased standard deviations; ``False``:
+            a zero shift and the columns' root mean squares.
+
+    Returns:
+        ``(shift, scale)``, each ``(C,)`` in the dtype of ``values``.
+
+    Examples:
+        >>> values = torch.tensor([[1.0, 5.0], [3.0, 5.0]])
+        >>> column_statistics(values)
+        (tensor([2., 5.]), tensor([1.4142, 1.0000]))
+        >>> column_statistics(values, center=False)
+        (tensor([0., 0.]), tensor([2.2361, 5.0000]))
+    """
+    if center:
+        shift, scale = values.mean(0), values.std(0)
+    else:
+        shift, scale = torch.zeros_like(values[0]), values.pow(2).mean(0).sqrt()
+    tiny = torch.finfo(values.dtype).eps ** 0.5
+    return shift, torch.where(scale > tiny, scale, torch.ones_like(scale))
+
+
+__all__ = [
+    "DynamicsModel",
+    "SamplePaths",
+    "column_statistics",
+    "model_inputs",
+    "module_dtype",
+    "transition_pairs",
+]

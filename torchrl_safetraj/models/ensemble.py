@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_safetraj.models.base import transition_pairs
+from torchrl_safetraj.models.base import column_statistics, model_inputs, transition_pairs
 
 
 def _members_forward(
@@ -328,25 +328,20 @@ class EnsembleDynamics(nn.Module):
 
     def _inputs(self, observation: Tensor, action: Tensor) -> Tensor:
         self._check_fitted()
-        if observation.shape[-1:] != (self.obs_dim,) or action.shape[-1:] != (self.action_dim,):
-            raise ValueError(
-                f"EnsembleDynamics: observation must be (*batch, {self.obs_dim}) and action "
-                f"(*batch, {self.action_dim}), got {tuple(observation.shape)} and "
-                f"{tuple(action.shape)}."
-            )
-        if observation.shape[:-1] != action.shape[:-1]:
-            raise ValueError(
-                f"EnsembleDynamics: observation and action batch shapes differ: "
-                f"{tuple(observation.shape[:-1])} vs {tuple(action.shape[:-1])}."
-            )
-        return torch.cat([observation, action], dim=-1).to(self.dtype)
+        return model_inputs(
+            observation,
+            action,
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            dtype=self.dtype,
+            owner="EnsembleDynamics",
+        )
 
     def _set_statistics(self, inputs: Tensor, targets: Tensor) -> None:
         for prefix, values in (("input", inputs), ("target", targets)):
-            std = values.std(0, unbiased=False)
-            getattr(self, f"{prefix}_mean").copy_(values.mean(0))
-            # a constant column (e.g. an unused action) is centred, not scaled
-            getattr(self, f"{prefix}_std").copy_(torch.where(std > 1e-8, std, torch.ones_like(std)))
+            shift, scale = column_statistics(values)
+            getattr(self, f"{prefix}_mean").copy_(shift)
+            getattr(self, f"{prefix}_std").copy_(scale)
 
     def _standardise(self, inputs: Tensor, targets: Tensor) -> tuple[Tensor, Tensor]:
         return (

@@ -20,15 +20,18 @@ residuals' scale.
 
 from __future__ import annotations
 
-import copy
-
 import gpytorch
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_safetraj.models._fitting import exact_objective, minimise, sparse_objective
-from torchrl_safetraj.models.base import transition_pairs
+from torchrl_safetraj.models._fit_strategy import (
+    PreviousFit,
+    StagedFit,
+    Standardisation,
+    default_hyperparameters,
+)
+from torchrl_safetraj.models.base import column_statistics, model_inputs, transition_pairs
 from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
 
@@ -151,7 +154,9 @@ class GPDynamics(nn.Module):
         self.min_lengthscale = min_lengthscale
         self.center_targets = center_targets
         in_dim = obs_dim + action_dim
-        self.covar_module, self.likelihood = self._initial_hyperparameters()
+        self.covar_module, self.likelihood = default_hyperparameters(
+            obs_dim, in_dim, min_lengthscale=min_lengthscale, noise_floor=noise_floor
+        )
         if num_inducing is not None:
             self.inducing_points = nn.Parameter(torch.zeros(obs_dim, num_inducing, in_dim))
         for name, size in (
@@ -240,29 +245,19 @@ class GPDynamics(nn.Module):
         inputs, targets = self._training_pairs(data)
         linear = self._fit_mean(inputs, targets)
         residuals = targets - _linear(inputs, *linear)
-        stats = _standardisation(inputs, residuals, center_targets=self.center_targets)
-        x = (inputs - stats[0]) / stats[1]
-        y = ((residuals - stats[2]) / stats[3]).T.contiguous()  # (D, N)
-        candidates = []
-        for covar, likelihood, inducing, warm in self._starting_points(inputs, *stats):
-            raw, inducing, loss = self._optimise(x, y, _raw(covar, likelihood), inducing, warm)
-            if torch.isfinite(loss):
-                candidates.append((raw, inducing))
-                if not self.restart:
-                    break
-        if not candidates:
-            raise RuntimeError(
-                f"GP hyper-parameter optimisation diverged (loss {loss.item()}) from every "
-                "starting point; the model was left unchanged. Check the data for outliers."
-            )
-        raw, inducing = self._best_per_output(x, y, candidates)
+        standardisation = Standardisation(
+            *column_statistics(inputs), *column_statistics(residuals, center=self.center_targets)
+        )
+        raw, inducing = self._staged_fit().fit(
+            inputs, residuals, standardisation, previous=self._previous_fit()
+        )
         with torch.no_grad():
             if inducing is not None:
                 self.inducing_points.copy_(inducing)
             self.covar_module.base_kernel.raw_lengthscale.copy_(raw[:, None, :-2])
             self.covar_module.raw_outputscale.copy_(raw[:, -2])
             self.likelihood.noise_covar.raw_noise.copy_(raw[:, -1:])
-            self._set_data(inputs, targets, stats)
+            self._set_data(inputs, targets, standardisation)
             self.mean_weight, self.mean_bias = (t.detach().clone() for t in linear)
         self._build_posterior()
         return self
@@ -372,7 +367,8 @@ class GPDynamics(nn.Module):
             return inputs.new_zeros(self.obs_dim, inputs.shape[-1]), inputs.new_zeros(self.obs_dim)
         # ridge on standardised inputs and targets: the penalty means the same for every input;
         # centred inputs decouple the (unpenalised) intercept
-        x_mean, x_std, y_mean, y_std = _standardisation(inputs, targets, center_targets=True)
+        x_mean, x_std = column_statistics(inputs)
+        y_mean, y_std = column_statistics(targets)
         x, y = (inputs - x_mean) / x_std, (targets - y_mean) / y_std
         gram = x.T @ x
         gram.diagonal().add_(self.mean_ridge * x.shape[0])
@@ -389,17 +385,14 @@ class GPDynamics(nn.Module):
 
     def _inputs(self, observation: Tensor, action: Tensor) -> Tensor:
         self._check_fitted()
-        if observation.shape[-1:] != (self.obs_dim,) or action.shape[-1:] != (self.action_dim,):
-            raise ValueError(
-                f"observation must be (*batch, {self.obs_dim}) and action (*batch, "
-                f"{self.action_dim}), got {tuple(observation.shape)} and {tuple(action.shape)}."
-            )
-        if observation.shape[:-1] != action.shape[:-1]:
-            raise ValueError(
-                f"observation and action batch shapes differ: {tuple(observation.shape[:-1])} vs "
-                f"{tuple(action.shape[:-1])}."
-            )
-        return torch.cat([observation, action], dim=-1).to(self.dtype)
+        return model_inputs(
+            observation,
+            action,
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            dtype=self.dtype,
+            owner="GPDynamics",
+        )
 
     def _training_pairs(self, data: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Validated ``(inputs (N, D+U), targets (N, D))`` in the model's dtype."""
@@ -411,154 +404,32 @@ class GPDynamics(nn.Module):
             owner="GPDynamics",
         )
 
-    def _initial_hyperparameters(self):
-        """Fresh kernel and likelihood modules at the default starting point."""
-        batch = torch.Size([self.obs_dim])
-        covar = gpytorch.kernels.ScaleKernel(
-            gpytorch.kernels.RBFKernel(
-                ard_num_dims=self.obs_dim + self.action_dim,
-                batch_shape=batch,
-                lengthscale_constraint=gpytorch.constraints.GreaterThan(self.min_lengthscale),
-            ),
-            batch_shape=batch,
+    def _staged_fit(self) -> StagedFit:
+        """The fitting strategy with the model's current settings."""
+        return StagedFit(
+            max_iter=self.max_iter,
+            refine_iter=self.refine_iter,
+            subset_size=self.fit_subset_size,
+            tolerance=self.fit_tolerance,
+            restart=self.restart,
+            noise_floor=self.noise_floor,
+            min_lengthscale=self.min_lengthscale,
+            num_inducing=self.num_inducing,
         )
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(
-            batch_shape=batch, noise_constraint=gpytorch.constraints.GreaterThan(self.noise_floor)
+
+    def _previous_fit(self) -> PreviousFit | None:
+        """The fitted state a refit warm-starts from; ``None`` before the first fit."""
+        if self.num_data == 0:
+            return None
+        inducing = None if self.num_inducing is None else self.inducing_points.detach()
+        standardisation = Standardisation(
+            self.input_mean, self.input_std, self.target_mean, self.target_std
         )
-        covar.base_kernel.lengthscale = 1.0
-        covar.outputscale = 1.0
-        likelihood.noise = max(1e-2, 2 * self.noise_floor)
-        return covar, likelihood
+        return PreviousFit(self.covar_module, self.likelihood, inducing, standardisation)
 
-    def _starting_points(self, inputs, x_mean, x_std, y_mean, y_std):
-        """The warm start (after a first fit) and the default start, for L-BFGS."""
-        if self.num_data > 0:
-            yield *self._warm_start(x_mean, x_std, y_mean, y_std), True
-        covar, likelihood = self._initial_hyperparameters()
-        covar, likelihood = covar.to(self.dtype), likelihood.to(self.dtype)
-        inducing = None
-        if self.num_inducing is not None:
-            inducing = self._initial_inducing((inputs - x_mean) / x_std)
-        yield covar, likelihood, inducing, False
-
-    def _optimise(self, x, y, raw, inducing, warm):
-        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data.
-
-        Every stage runs one L-BFGS per output (see :meth:`_minimise_output`).
-        """
-        num_data = x.shape[0]
-        subset = self.fit_subset_size
-        if inducing is not None:
-            subset = max(subset, 2 * self.num_inducing)
-        if num_data <= subset:
-            stages = [(num_data, self.max_iter)]
-        elif warm:
-            stages = [(num_data, self.refine_iter)]
-        else:
-            stages = [(subset, self.max_iter), (num_data, self.refine_iter)]
-        generator = torch.Generator().manual_seed(0)
-        for size, max_iter in stages:
-            rows = torch.randperm(num_data, generator=generator)[:size].sort().values
-            x_s, y_s = (x, y) if size == num_data else (x[rows], y[:, rows])
-            fitted = [
-                self._minimise_output(
-                    x_s,
-                    y_s[d : d + 1],
-                    raw[d : d + 1],
-                    None if inducing is None else inducing[d : d + 1],
-                    max_iter,
-                )
-                for d in range(y.shape[0])
-            ]
-            raw = torch.cat([out[0] for out in fitted])
-            if inducing is not None:
-                inducing = torch.cat([out[1] for out in fitted])
-            loss = torch.stack([out[2] for out in fitted]).sum()
-            if not torch.isfinite(loss):
-                break
-        return raw, inducing, loss
-
-    def _minimise_output(self, x, y, raw, inducing, max_iter):
-        """L-BFGS on one output: ``y (1, n)``, ``raw (1, E + 2)``, ``inducing (1, M, E)``.
-
-        The outputs are independent, but one L-BFGS on their summed loss shares its line search
-        and curvature history between outputs of different scales: with the same iterations it
-        ends at a worse held-out likelihood, and takes longer
-        (docs/notes/2026-12-24-benchmark-history.md#one-l-bfgs-run-per-output-2026-12-22).
-        """
-        params = [raw] if inducing is None else [raw, inducing]
-        objective = self._objective(x, y, sparse=inducing is not None)
-        params, loss, _ = minimise(
-            objective, params, max_iter=max_iter, tolerance=self.fit_tolerance
-        )
-        return params[0], params[1] if inducing is not None else None, loss
-
-    def _objective(self, x, y, *, sparse: bool):
-        """The exact or the sparse fitting objective on ``(x, y)``, with the model's floors."""
-        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
-        if not sparse:
-            return exact_objective(x, y, **floors)
-        jitter = gpytorch.settings.cholesky_jitter.value(self.dtype)
-        return sparse_objective(x, y, jitter=jitter, **floors)
-
-    def _best_per_output(self, x, y, candidates):
-        """``(raw, inducing)`` taking each output's hyper-parameters (and inducing inputs)
-        from the candidate with the lowest loss on that output (the outputs are independent)."""
-        raw, inducing = candidates[0]
-        if len(candidates) == 1:
-            return raw, inducing
-        losses = torch.stack([self._output_losses(x, y, *c) for c in candidates])  # (C, D)
-        best, outputs = losses.argmin(0), torch.arange(losses.shape[1])
-        raw = torch.stack([c[0] for c in candidates])[best, outputs]
-        if inducing is not None:
-            inducing = torch.stack([c[1] for c in candidates])[best, outputs]
-        return raw, inducing
-
-    def _output_losses(self, x, y, raw, inducing) -> Tensor:
-        """The loss of every output on all data, ``(D,)`` (``+inf`` where it fails)."""
-        losses = []
-        for d in range(y.shape[0]):
-            params = [raw[d : d + 1]] if inducing is None else [raw[d : d + 1], inducing[d : d + 1]]
-            objective = self._objective(x, y[d : d + 1], sparse=inducing is not None)
-            loss, *_ = objective(*params)
-            losses.append(loss)
-        return torch.stack(losses)
-
-    def _warm_start(self, x_mean, x_std, y_mean, y_std):
-        """Copies of the hyper-parameter modules, re-expressed in the new standardisation."""
-        covar = copy.deepcopy(self.covar_module)
-        likelihood = copy.deepcopy(self.likelihood)
-        y_ratio = (self.target_std / y_std) ** 2
-        with torch.no_grad():
-            kernel = covar.base_kernel
-            lengthscale = kernel.lengthscale * self.input_std / x_std
-            kernel.lengthscale = _inside(lengthscale, kernel.raw_lengthscale_constraint)
-            covar.outputscale = covar.outputscale * y_ratio
-            noise = likelihood.noise * y_ratio.unsqueeze(-1)
-            likelihood.noise = _inside(noise, likelihood.noise_covar.raw_noise_constraint)
-        inducing = None
-        if self.num_inducing is not None:
-            raw = self.inducing_points.detach() * self.input_std + self.input_mean
-            inducing = (raw - x_mean) / x_std
-        return covar, likelihood, inducing
-
-    def _initial_inducing(self, inputs: Tensor) -> Tensor:
-        """Inducing inputs drawn from the standardised training inputs, ``(D, M, E)``."""
-        n = inputs.shape[0]
-        idx = torch.stack(
-            [
-                torch.randperm(max(n, self.num_inducing))[: self.num_inducing] % n
-                for _ in range(self.obs_dim)
-            ]
-        )
-        jitter = 1e-3 * torch.randn(idx.shape + inputs.shape[-1:], dtype=inputs.dtype)
-        return inputs[idx] + jitter * (idx >= n).unsqueeze(-1)
-
-    def _set_data(self, inputs, targets, stats) -> None:
-        names = ("train_inputs", "train_targets", "input_mean", "input_std")
-        for name, value in zip(
-            (*names, "target_mean", "target_std"), (inputs, targets, *stats), strict=True
-        ):
+    def _set_data(self, inputs, targets, standardisation: Standardisation) -> None:
+        names = ("train_inputs", "train_targets", *Standardisation._fields)
+        for name, value in zip(names, (inputs, targets, *standardisation), strict=True):
             setattr(self, name, value.detach().clone())
 
     def _build_posterior(self) -> None:
@@ -595,35 +466,6 @@ class GPDynamics(nn.Module):
         )
 
 
-def _raw(covar: gpytorch.kernels.ScaleKernel, likelihood) -> Tensor:
-    """The raw hyper-parameters as one ``(D, E + 2)`` tensor (see :mod:`._fitting`)."""
-    return torch.cat(
-        [
-            covar.base_kernel.raw_lengthscale.detach().squeeze(-2),
-            covar.raw_outputscale.detach().unsqueeze(-1),
-            likelihood.noise_covar.raw_noise.detach(),
-        ],
-        dim=-1,
-    )
-
-
 def _linear(z: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """``z W^T + c``: ``(*batch, E)``, ``(D, E)``, ``(D,)`` -> ``(*batch, D)``."""
     return nn.functional.linear(z, weight, bias)
-
-
-def _inside(value: Tensor, constraint: gpytorch.constraints.GreaterThan) -> Tensor:
-    """``value`` moved just above the constraint's lower bound (kept in its own dtype)."""
-    return value.clamp_min(float(constraint.lower_bound) * (1 + 1e-6) + 1e-12)
-
-
-def _standardisation(
-    inputs: Tensor, targets: Tensor, *, center_targets: bool
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Input mean and std, target shift and scale (the shift is zero for a zero prior mean)."""
-    tiny = torch.finfo(inputs.dtype).eps ** 0.5
-    if center_targets:
-        shift, scale = targets.mean(0), targets.std(0)
-    else:
-        shift, scale = torch.zeros_like(targets[0]), targets.pow(2).mean(0).sqrt()
-    return inputs.mean(0), inputs.std(0).clamp_min(tiny), shift, scale.clamp_min(tiny)
