@@ -5,7 +5,7 @@ import re
 import pytest
 import torch
 
-from torchrl_safetraj.models.base import column_statistics, model_inputs
+from torchrl_safetraj.models.base import MIN_SCALE, column_statistics, model_inputs
 
 
 def _inputs(observation, action, dtype=torch.float64):
@@ -68,8 +68,7 @@ def test_column_statistics_without_centring_are_zero_and_the_root_mean_square():
 def test_a_constant_column_is_centred_not_scaled(center, dtype):
     values = torch.randn(20, 3, generator=torch.Generator().manual_seed(2), dtype=dtype)
     values[:, 1] = 0.0 if not center else -1.25  # the RMS of zeros, the std of a constant
-    tiny = torch.finfo(dtype).eps ** 0.5
-    values[:, 2] = values[:, 2] * 0.5 * tiny / values[:, 2].pow(2).mean().sqrt()  # below sqrt(eps)
+    values[:, 2] = values[:, 2] * 0.5 * MIN_SCALE / values[:, 2].pow(2).mean().sqrt()  # below it
     shift, scale = column_statistics(values, center=center)
     assert scale[1] == 1.0 and scale[2] == 1.0
     assert scale[0] != 1.0

@@ -21,10 +21,9 @@ constraints (so the fitted modules' state dicts are gpytorch's). The kernel is
 (``exp(-600) ~ 1e-261``): far-apart inputs then never produce subnormal floats, whose
 arithmetic slows the fit down on CPUs without flush-to-zero (docs/gp_dynamics.md#numerics).
 
-A fit from scratch first optimises on a random subset of at most ``subset_size`` points, an
-evaluation ``(N / subset_size)^3`` times cheaper, then refines on all the data from there; a
-warm start refines directly. L-BFGS stops when the loss changes by less than ``tolerance``
-per datum and output, or after ``max_iter`` iterations.
+:func:`minimise` runs L-BFGS on one objective until the loss changes by less than
+``tolerance`` per datum and output, or for ``max_iter`` iterations; the staged fit that calls
+it (a subset, then all the data; warm starts and restarts) is :mod:`._fit_strategy`.
 """
 
 from __future__ import annotations

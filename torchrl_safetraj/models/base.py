@@ -190,11 +190,14 @@ def model_inputs(
     return torch.cat([observation, action], dim=-1).to(dtype)
 
 
+MIN_SCALE = 1e-8  # a column scale at or below it is treated as constant
+
+
 def column_statistics(values: Tensor, *, center: bool = True) -> tuple[Tensor, Tensor]:
     """Per-column shift and scale that standardise ``values``: ``(values - shift) / scale``.
 
-    A column whose scale is at most ``sqrt(eps)`` of the dtype (a constant column, e.g. an
-    unused action) gets scale ``1``: it is centred, not scaled.
+    A column whose scale is at most ``MIN_SCALE`` (``1e-8``, BoTorch's ``Standardize`` rule: a
+    constant column, e.g. an unused action) gets scale ``1``: it is centred, not scaled.
 
     Args:
         values: ``(N, C)``, ``N >= 2`` when centring.
@@ -215,11 +218,11 @@ def column_statistics(values: Tensor, *, center: bool = True) -> tuple[Tensor, T
         shift, scale = values.mean(0), values.std(0)
     else:
         shift, scale = torch.zeros_like(values[0]), values.pow(2).mean(0).sqrt()
-    tiny = torch.finfo(values.dtype).eps ** 0.5
-    return shift, torch.where(scale > tiny, scale, torch.ones_like(scale))
+    return shift, torch.where(scale > MIN_SCALE, scale, torch.ones_like(scale))
 
 
 __all__ = [
+    "MIN_SCALE",
     "DynamicsModel",
     "SamplePaths",
     "column_statistics",
