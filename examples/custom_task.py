@@ -4,7 +4,7 @@ A task is data plus three torch functions (reward distance, penalty, violation),
 env that takes the task as its ``task`` keyword, and a recipe of training defaults. Train it
 from the folder of this file (docs/tasks.md#writing-a-task):
 
-    safetraj train --task custom_task:make_pendulum_task
+    safetraj train --task custom_task:make_pendulum_task --no-video
 
 The state is Pendulum-v1's own ``[theta, theta_dot]`` (``theta = 0`` upright, not wrapped); a
 swing-up must pass the bottom at about 4.7 rad/s or more, so the limit of 6 rad/s binds a

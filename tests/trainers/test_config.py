@@ -221,8 +221,8 @@ def test_every_resolved_value_of_each_recipe_is_the_documented_one():
             else str(value)
         )
 
-    for name, cells in rows.items():
-        assert cells == [shown(getattr(cfg, name)) for cfg in configs], name
+    for name, cells in rows.items():  # BASE's value, then the resolved ones
+        assert cells == [shown(BASE[name])] + [shown(getattr(cfg, name)) for cfg in configs], name
 
 
 def test_the_low_ceiling_panda_is_the_panda_at_0_52_m_with_a_slower_warm_up():

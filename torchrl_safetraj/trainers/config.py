@@ -60,7 +60,7 @@ class TrainConfig:
     num_paths: int | None = None  #: P, GP function samples per imagined rollout (Eq. 8).
     horizon: int | None = None  #: T, imagined rollout length (default: the task's horizon).
     num_features: int | None = None  #: random Fourier features per path, output (Eq. 7).
-    fixed_samples: bool | None = None  #: one draw of paths and x0 per episode, not per policy step.
+    fixed_samples: bool | None = None  #: one draw of paths and x0 per update, not per policy step.
     path_pool: int | None = None  #: Q >= P functions drawn once per update, P per step; 0: no pool.
     max_resample_attempts: int | None = None  #: redraws when every trajectory is rejected.
     skip_patience: int | None = None  #: all-rejected steps in a row that end an update.

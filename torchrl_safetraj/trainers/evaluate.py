@@ -65,6 +65,28 @@ def make_real_env(
     return TransformedEnv(base, Compose(*transforms))
 
 
+def check_renders(task: Task) -> None:
+    """Renders one frame of the task's real env, so a run that records videos fails before it
+    starts when the env cannot render (a missing renderer such as pygame, say).
+
+    Raises:
+        ValueError: naming the env, the renderer's error and the two ways out.
+    """
+    env = None
+    try:
+        env = make_real_env(task, render=True)
+        env.reset()
+    except Exception as err:  # noqa: BLE001 - any failure to render means: no video
+        detail = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise ValueError(
+            f"--video: the real env {task.env_id!r} cannot render frames ({type(err).__name__}: "
+            f"{detail}); install what it names, or pass --no-video."
+        ) from None
+    finally:
+        if env is not None:
+            env.close()
+
+
 def episode_metrics(task: Task, episode: TensorDictBase) -> dict[str, float]:
     """Scores one real episode.
 
@@ -295,6 +317,7 @@ def evaluation_metrics(
 __all__ = [
     "EVAL_EPISODES",
     "caption_frames",
+    "check_renders",
     "episode_metrics",
     "evaluation_metrics",
     "evaluate_policy",

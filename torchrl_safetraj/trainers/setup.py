@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 
 from torchrl_safetraj.trainers.config import TrainConfig
+from torchrl_safetraj.trainers.evaluate import check_renders
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 #: options a resumed run may change (the rest must match its ``config.yaml``)
@@ -71,8 +72,9 @@ def prepare_train(
         ``(config, run folder, resume)``.
 
     Raises:
-        ValueError: on any bad input (another process writing the folder included), with
-            nothing created or changed.
+        ValueError: on any bad input (another process writing the folder included, or a
+            real env that cannot render the videos asked for), with nothing created or
+            changed.
     """
     fields = {field.name for field in dataclasses.fields(TrainConfig)}
     given = {name: value for name, value in options.items() if name in fields}
@@ -80,6 +82,8 @@ def prepare_train(
         given = {**read_config_file(config_file), **given}
     if resume is None:
         config = TrainConfig.from_dict(given, source="options").resolve()
+        if config.video:
+            check_renders(config.make_task())
         return config, RunDir.create(config.run_dir, config), False  # validates first
     run = RunDir.open(resume)
     run.check_metrics_columns()
@@ -95,6 +99,8 @@ def prepare_train(
             )
     overrides = {name: given[name] for name in RESUMABLE if name in given}
     config = dataclasses.replace(saved, **overrides).resolve()
+    if config.video:
+        check_renders(config.make_task())
     run.lock()  # a second writer stops here
     try:
         policy_done = run.episodes_done() - config.random_episodes
