@@ -32,7 +32,8 @@ memory ops (gathers, copies, views) as none. The machine's matrix-product rate i
 1024 x 1024 x 1024 float32 ``torch.mm`` at the same threads; ``of peak`` is the step's
 operations per second over that rate.
 
-Run: ``python benchmarks/policy_step.py`` (about 2 minutes on 2 cores; ``--task`` picks one).
+Run: ``python benchmarks/policy_step.py`` (about 2 minutes on 2 cores; ``--task`` picks one;
+``--num-inducing M`` fits the sparse GP, whose paths' data term has M support points, not N).
 """
 
 from __future__ import annotations
@@ -85,10 +86,15 @@ def panda_data(exp, n: int, seed: int = 0) -> TensorDict:
     return torch.cat(parts)[:n].to(torch.float64)
 
 
-def setup(task_name: str):
+def setup(task_name: str, num_inducing: int | None = None):
     """The run's components with a fitted GP and drawn paths; the policy made non-trivial."""
     config = TrainConfig(
-        task=task_name, gp_max_iter=5, gp_restart=False, wandb="disabled", video=False
+        task=task_name,
+        gp_max_iter=5,
+        gp_restart=False,
+        num_inducing=num_inducing,
+        wandb="disabled",
+        video=False,
     ).resolve()
     exp = build(config)
     exp.collector.shutdown()
@@ -157,6 +163,14 @@ def matmul_rate() -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", choices=["cartpole", "panda", "both"], default="both")
+    parser.add_argument(
+        "--num-inducing",
+        type=int,
+        default=None,
+        metavar="M",
+        help="fit a sparse GP on M inducing points (the paths' data term then has M, not N, "
+        "support points); default: the exact GP",
+    )
     args = parser.parse_args()
     torch.set_flush_denormal(True)
     rate = matmul_rate()
@@ -167,12 +181,13 @@ def main() -> None:
     tasks = ["cartpole", "panda"] if args.task == "both" else [args.task]
     for task_name in tasks:
         tic = time.perf_counter()
-        config, exp, start = setup(task_name)
+        config, exp, start = setup(task_name, args.num_inducing)
         params = list(exp.policy.parameters())
         base = exp.loss._base_env
         print(
             f"\n{task_name}: P={base.num_paths} (pool {base.pool_size}) T={config.horizon} "
-            f"F={config.num_features} N={NUM_DATA[task_name]} D={exp.task.obs_dim} "
+            f"F={config.num_features} N={NUM_DATA[task_name]} M={config.num_inducing} "
+            f"D={exp.task.obs_dim} "
             f"U={exp.task.action_dim} {config.dtype}, {config.safety} (set-up "
             f"{time.perf_counter() - tic:.0f} s)"
         )
