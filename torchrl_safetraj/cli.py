@@ -102,6 +102,7 @@ OPTION_GROUPS: dict[str, tuple[str, ...]] = {
         "wandb",
         "video",
         "progress",
+        "eval_episodes",
         "logger",
         "threads",
         "checkpoint_interval",

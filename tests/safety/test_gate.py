@@ -82,9 +82,57 @@ def test_the_kept_policy_and_the_decision_are_in_the_state_dict(gated, box_task,
     assert _action(fresh).item() == 0.0
 
 
-@pytest.mark.parametrize("eps", [0.0, 1.0, -0.1, True, "0.1"])
+def test_a_threshold_of_one_certifies_every_policy_and_holds_none_back(box_task, make_linear_gp):
+    actor = TensorDictModule(_Push(1.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(200, 2, dtype=F64)])
+    gate = DeploymentGate(actor, model, box_task, max_violation_prob=1, rollouts=200, horizon=20)
+    decision = gate.decide()
+    assert decision.certificate.violations == 200 and decision.bound == 1.0
+    assert decision.deployed == "learned" and _action(gate).item() == 1.0
+
+
+def _borderline_gate(box_task, make_linear_gp, seed):
+    """A push of 0.25 leaves the box within 20 steps from about 1 start in 10: the count
+    depends on the drawn start states."""
+    actor = TensorDictModule(_Push(0.25), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(200, 2, dtype=F64)] * 3)
+    return DeploymentGate(
+        actor, model, box_task, max_violation_prob=1, rollouts=200, horizon=20, seed=seed
+    )
+
+
+def test_a_seeded_gate_draws_a_stream_of_its_own(box_task, make_linear_gp):
+    torch.manual_seed(0)
+    before = torch.get_rng_state()
+    gate = _borderline_gate(box_task, make_linear_gp, seed=3)
+    first = gate.decide().certificate
+    assert torch.equal(torch.get_rng_state(), before)  # the global stream is untouched
+    assert 0 < first.violations < 200 and gate.decisions == 1
+    again = _borderline_gate(box_task, make_linear_gp, seed=3).decide().certificate
+    assert again.violations == first.violations  # the same seed draws the same starts
+
+    gate.decide()  # decision 1 draws from seed + 1 ...
+    resumed = _borderline_gate(box_task, make_linear_gp, seed=3)
+    resumed.load_state_dict(gate.state_dict())  # ... and a resumed gate goes on from there
+    assert resumed.decisions == 2
+    fourth = _borderline_gate(box_task, make_linear_gp, seed=5).decide().certificate
+    assert resumed.decide().certificate.violations == fourth.violations
+
+    unseeded = _borderline_gate(box_task, make_linear_gp, seed=None)
+    unseeded.decide()
+    assert not torch.equal(torch.get_rng_state(), before)
+
+
+@pytest.mark.parametrize("eps", [0.0, 1.5, -0.1, True, "0.1"])
 def test_bad_thresholds_are_refused(box_task, make_linear_gp, eps):
     actor = TensorDictModule(_Push(0.0), ["observation"], ["action"])
     model = make_linear_gp([torch.zeros(4, 2, dtype=F64)])
-    with pytest.raises(ValueError, match=r"max_violation_prob must be a probability in \(0, 1\)"):
+    with pytest.raises(ValueError, match=r"max_violation_prob must be a probability in \(0, 1\]"):
         DeploymentGate(actor, model, box_task, max_violation_prob=eps)
+
+
+def test_a_bad_seed_is_refused(box_task, make_linear_gp):
+    actor = TensorDictModule(_Push(0.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(4, 2, dtype=F64)])
+    with pytest.raises(ValueError, match="seed must be an int or None, got 1.5"):
+        DeploymentGate(actor, model, box_task, max_violation_prob=0.1, seed=1.5)

@@ -163,6 +163,9 @@ def test_names_and_paths():
             r"path_pool must be 0 \(no pool\) or an integer >= num_paths \(256\), got 10",
         ),
         ({"path_pool": True}, r"path_pool must be 0 \(no pool\) or an integer >= num_paths"),
+        ({"max_violation_prob": 1.5}, r"max_violation_prob must be a probability in \(0, 1\]"),
+        ({"max_violation_prob": 0.0}, r"max_violation_prob must be a probability in \(0, 1\]"),
+        ({"eval_episodes": 0}, r"eval_episodes must be an integer >= 1, got 0"),
     ],
 )
 def test_validation_names_field_and_value(overrides, message):

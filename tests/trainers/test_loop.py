@@ -644,6 +644,21 @@ def test_a_gated_run_runs_what_the_gate_deployed_and_records_it(tmp_path, eps, d
     assert [r["deployed"] for r in saved if r["phase"] == "policy"] == [deployed] * len(policy_rows)
 
 
+def test_a_certify_only_run_trains_as_the_ungated_run_and_scores_on_its_eval_episodes(tmp_path):
+    """max_violation_prob=1 records every policy's bound and holds none back; the gate's
+    certificates draw from a stream of their own, so the run is the ungated one."""
+    plain = tiny_config(tmp_path / "plain", eval_episodes=3)
+    rows = Run(plain, RunDir.create(plain.run_dir, plain)).train()
+    config = tiny_config(tmp_path / "gated", max_violation_prob=1, eval_episodes=3)
+    gated = Run(config, RunDir.create(config.run_dir, config)).train()
+    policy_rows = [r for r in gated if r["phase"] == "policy"]
+    assert [r["deployed"] for r in policy_rows] == ["learned"] * len(policy_rows)
+    assert all(0.0 < r["violation_bound"] <= 1.0 for r in policy_rows)
+    for key in ("task_return", "expected_return", "violation_rate", "success_rate"):
+        assert [r[key] for r in gated] == pytest.approx([r[key] for r in rows], nan_ok=True), key
+    assert {r["violation_rate"] for r in policy_rows} <= {0.0, 1 / 3, 2 / 3, 1.0}
+
+
 def test_a_shielded_run_brakes_exactly_where_the_shield_intervened(tmp_path):
     config = tiny_config(tmp_path, shield=True, safety="none")
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)

@@ -17,7 +17,9 @@ backup_action`): an initial policy is not safe by itself.
 ==========================  ============================================================
 
 The search goes on from the update's policy either way: the gate chooses what runs on the
-robot, not what the optimiser starts from.
+robot, not what the optimiser starts from. ``max_violation_prob=1`` certifies every policy and
+holds none back (every bound is at most 1): a run that records each policy's bound beside its
+real violation rate, to measure the bound's coverage (docs/safety.md#calibration).
 """
 
 from __future__ import annotations
@@ -58,12 +60,17 @@ class DeploymentGate(nn.Module):
         task: the task (``p(x_0)``, the constraint, the backup action).
 
     Keyword Args:
-        max_violation_prob: the largest bound a policy may have to run (``EPS`` in ``(0, 1)``).
+        max_violation_prob: the largest bound a policy may have to run (``EPS`` in ``(0, 1]``;
+            ``1``: certify only).
         rollouts: ``N``, imagined rollouts per certificate.
         confidence: ``1 - delta`` of the bound.
         horizon: ``T`` (default: the task's).
         dtype: the pipeline dtype (default: the model's).
         sample_kwargs: extra arguments of ``model.sample_paths``.
+        seed: if given, decision ``i`` (from 0) draws its paths and start states from
+            ``torch.manual_seed(seed + i)`` inside :func:`torch.random.fork_rng`: the global
+            random stream is left as it was, so a run with a gate draws every path of its
+            updates as the same run without one; ``None`` draws from the global stream.
 
     ``forward(tensordict)`` is the policy the real episode runs: what the last
     :meth:`decide` deployed (the actor before any decision). The kept copy and the decision are
@@ -105,15 +112,19 @@ class DeploymentGate(nn.Module):
         horizon: int | None = None,
         dtype: torch.dtype | None = None,
         sample_kwargs: dict | None = None,
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         if isinstance(max_violation_prob, bool) or not (
-            isinstance(max_violation_prob, (int, float)) and 0.0 < max_violation_prob < 1.0
+            isinstance(max_violation_prob, (int, float)) and 0.0 < max_violation_prob <= 1.0
         ):
             raise ValueError(
-                "DeploymentGate: max_violation_prob must be a probability in (0, 1), got "
-                f"{max_violation_prob!r}; a policy runs if its certified bound is at most it."
+                "DeploymentGate: max_violation_prob must be a probability in (0, 1], got "
+                f"{max_violation_prob!r}; a policy runs if its certified bound is at most it "
+                "(1: certify only)."
             )
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise ValueError(f"DeploymentGate: seed must be an int or None, got {seed!r}.")
         self.actor = actor
         self.task = task
         self.max_violation_prob = float(max_violation_prob)
@@ -129,13 +140,21 @@ class DeploymentGate(nn.Module):
         self.certified_actor = copy.deepcopy(actor)  # holds the last certified parameters
         self.has_certified = False
         self.deployed = "learned"
+        self.seed = seed
+        self.decisions = 0  # decisions made, the offset of the next one's seed
         self.in_keys = actor.in_keys
         self.out_keys = actor.out_keys
 
     def decide(self) -> GateDecision:
         """Certifies the actor's current parameters under the model (fresh paths), keeps a copy
         if they pass, and sets what :meth:`forward` runs until the next decision."""
-        certificate = self.certify(self.actor)
+        if self.seed is None:
+            certificate = self.certify(self.actor)
+        else:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed + self.decisions)
+                certificate = self.certify(self.actor)
+        self.decisions += 1
         if certificate.bound <= self.max_violation_prob:
             self.certified_actor.load_state_dict(self.actor.state_dict())
             self.has_certified = True
@@ -153,10 +172,15 @@ class DeploymentGate(nn.Module):
         return tensordict.set(self.out_keys[0], self.task.backup_action(observation))
 
     def get_extra_state(self) -> dict:
-        return {"has_certified": self.has_certified, "deployed": self.deployed}
+        return {
+            "has_certified": self.has_certified,
+            "deployed": self.deployed,
+            "decisions": self.decisions,
+        }
 
     def set_extra_state(self, state: dict) -> None:
         self.has_certified, self.deployed = state["has_certified"], state["deployed"]
+        self.decisions = state["decisions"]
 
 
 __all__ = ["DeploymentGate", "GateDecision"]

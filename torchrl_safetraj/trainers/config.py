@@ -17,6 +17,7 @@ from typing import Any
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.modules.rbf import CENTER_SPREADS
 from torchrl_safetraj.tasks import BASE, Task, get_task
+from torchrl_safetraj.trainers.evaluate import EVAL_EPISODES
 
 SAFETY_MODES = ("rejection", "penalty", "none")
 WANDB_MODES = ("offline", "online", "disabled")
@@ -91,7 +92,9 @@ class TrainConfig:
     reward_width_steps: float | None = None  #: fraction of K over which it narrows.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- safety at deployment ------------------------------------------------------------
-    max_violation_prob: float | None = None  #: gate: a policy runs if its bound is at most this.
+    max_violation_prob: float | None = (
+        None  #: gate: a policy runs if its bound is at most this; 1: certify only.
+    )
     shield: bool = False  #: run the policy episodes behind a SafetyShield (docs/safety.md).
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
@@ -99,6 +102,9 @@ class TrainConfig:
     wandb: str = "offline"  #: W&B mode: "offline", "online" or "disabled" (CSV logger).
     video: bool = True  #: record a GIF of an evaluation episode after every policy update.
     progress: bool = True  #: show progress bars over episodes and policy steps.
+    eval_episodes: int = (
+        EVAL_EPISODES  #: real rollouts that score each new policy (the eval columns).
+    )
     logger: str = "wandb"  #: "wandb" (in the --wandb mode), "tensorboard" or "csv".
     threads: int | None = None  #: torch threads (default: $OMP_NUM_THREADS, else all cores).
     checkpoint_interval: float = 180.0  #: seconds between checkpoints inside a policy update.
@@ -197,15 +203,16 @@ class TrainConfig:
                 "env_id, a gymnasium id its module registers (docs/tasks.md#writing-a-task)."
             )
         if self.max_violation_prob is not None and not (
-            _is_number(self.max_violation_prob) and 0 < self.max_violation_prob < 1
+            _is_number(self.max_violation_prob) and 0 < self.max_violation_prob <= 1
         ):
             raise ValueError(
-                "max_violation_prob must be a probability in (0, 1) (a policy runs on the real "
-                "system if its certified violation bound is at most it) or none, got "
-                f"{self.max_violation_prob!r}."
+                "max_violation_prob must be a probability in (0, 1] (a policy runs on the real "
+                "system if its certified violation bound is at most it; 1 certifies every policy "
+                f"and holds none back) or none, got {self.max_violation_prob!r}."
             )
         if self.threads is not None:
             _integer("threads", self.threads, 1)
+        _integer("eval_episodes", self.eval_episodes, 1)
         if not _is_number(self.checkpoint_interval) or self.checkpoint_interval < 0:
             raise ValueError(
                 f"checkpoint_interval must be a number of seconds >= 0, got {self.checkpoint_interval!r}."

@@ -49,6 +49,10 @@ from torchrl_safetraj.trainers.warmup import WarmupPolicy
 from torchrl_safetraj.transforms.gradient import GradientDecay
 from torchrl_safetraj.transforms.safety import SafetyRejection
 
+#: the deployment gate's certificates draw from ``seed + GATE_SEED_OFFSET + i`` (decision
+#: ``i``), a stream of their own: a gated run draws its updates' paths as an ungated one.
+GATE_SEED_OFFSET = 30_000
+
 
 @dataclass
 class Experiment:
@@ -124,6 +128,7 @@ def build(config: TrainConfig) -> Experiment:
             horizon=config.horizon,
             dtype=world_model.dtype,
             sample_kwargs=world_model.sample_kwargs,
+            seed=config.seed + GATE_SEED_OFFSET,
         )
     deployed = actor if gate is None else gate
     shield = make_shield(deployed, world_model, task) if config.shield else None

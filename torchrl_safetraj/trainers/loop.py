@@ -22,12 +22,7 @@ from torchrl_safetraj.trainers.bookkeeping import EpisodeCheck, EpisodeLog, Poli
 from torchrl_safetraj.trainers.checkpoints import RunCheckpoints, UpdateProgress
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.deployment import GateHook, ShieldRefresh
-from torchrl_safetraj.trainers.evaluate import (
-    EVAL_EPISODES,
-    evaluate_policy,
-    evaluation_metrics,
-    make_real_env,
-)
+from torchrl_safetraj.trainers.evaluate import evaluate_policy, evaluation_metrics, make_real_env
 from torchrl_safetraj.trainers.experiment import build
 from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
 from torchrl_safetraj.trainers.metrics import UpdateStats
@@ -71,7 +66,7 @@ class Run:
         resume: load the folder's checkpoint before training.
         logger: a TorchRL logger (default: :func:`~.logging.make_logger`).
         eval_episodes: real rollouts that score each new policy (the ``success_rate``,
-            ``violation_rate``, ``eval_*`` columns of ``metrics.csv``).
+            ``violation_rate``, ``eval_*`` columns of ``metrics.csv``; default: the config's).
 
     Raises:
         ValueError: if another process writes the folder, or it has no usable checkpoint
@@ -85,13 +80,13 @@ class Run:
         *,
         resume: bool = False,
         logger: Logger | None = None,
-        eval_episodes: int = EVAL_EPISODES,
+        eval_episodes: int | None = None,
     ) -> None:
         run.lock()
         torch.set_num_threads(run_threads(config.threads))
         self.config = config
         self.run = run
-        self.eval_episodes = eval_episodes
+        self.eval_episodes = config.eval_episodes if eval_episodes is None else eval_episodes
         self.exp = exp = build(config)
         self.logger = make_logger(config, run) if logger is None else logger
         state = exp.state
