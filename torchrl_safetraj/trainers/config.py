@@ -92,9 +92,7 @@ class TrainConfig:
     reward_width_steps: float | None = None  #: fraction of K over which it narrows.
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- safety at deployment ------------------------------------------------------------
-    max_violation_prob: float | None = (
-        None  #: gate: a policy runs if its bound is at most this; 1: certify only.
-    )
+    max_violation_prob: float | None = None  #: gate: run a policy if its bound <= it; 1: certify.
     shield: bool = False  #: run the policy episodes behind a SafetyShield (docs/safety.md).
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
@@ -102,9 +100,7 @@ class TrainConfig:
     wandb: str = "offline"  #: W&B mode: "offline", "online" or "disabled" (CSV logger).
     video: bool = True  #: record a GIF of an evaluation episode after every policy update.
     progress: bool = True  #: show progress bars over episodes and policy steps.
-    eval_episodes: int = (
-        EVAL_EPISODES  #: real rollouts that score each new policy (the eval columns).
-    )
+    eval_episodes: int = EVAL_EPISODES  #: real rollouts that score each new policy.
     logger: str = "wandb"  #: "wandb" (in the --wandb mode), "tensorboard" or "csv".
     threads: int | None = None  #: torch threads (default: $OMP_NUM_THREADS, else all cores).
     checkpoint_interval: float = 180.0  #: seconds between checkpoints inside a policy update.
