@@ -19,11 +19,14 @@ forces, with random policy weights and feedback gains; the Panda's on real PyBul
 of a default run's episode-13 policy with exploration noise (``panda_data``), and that policy
 (no imagined trajectory is rejected, so no redraws).
 
-``env`` is the rollout of commit 8fe72b8 and before (``PILCOLoss(rollout="env")``: TorchRL's
+``env (8fe72b8)`` is the step of commit 8fe72b8 (``PILCOLoss(rollout="env")``: TorchRL's
 ``env.rollout`` of the model env, :class:`~torchrl_safetraj.models.pathwise.GPSamplePaths`
-evaluated per step, gathering each row's path tensors at every step); ``fused`` is today's default
-(:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`, bound paths). Both run on the
-same paths and start states in this process. Times are the best of 5 means over a few steps
+evaluated per step, gathering each row's path tensors at every step, and the policy evaluated
+as it was then, every parameter-only product at every step: ``_policy_baseline.StepwiseRBF``);
+``fused`` is today's default (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`, bound
+paths, the policy's ``bind``); ``fused, stepwise policy`` is the fused rollout with the
+8fe72b8 policy (the share of the policy's ``bind``); ``fused compiled`` adds
+``compile_policy=True``. All run on the same paths and start states in this process. Times are the best of 5 means over a few steps
 after a warm-up (``pathwise._timed``).
 
 Operation counts are of one step, counted by a dispatch mode: matrix products as ``2 m n k``,
@@ -43,8 +46,10 @@ import time
 from pathlib import Path
 
 import torch
+from _policy_baseline import StepwiseRBF
 from pathwise import _timed, cartpole_data
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -55,11 +60,13 @@ from torchrl_safetraj.trainers.experiment import build
 
 NUM_DATA = {"cartpole": 450, "panda": 1300}
 PANDA_FIXTURE = Path(__file__).parents[1] / "tests/models/data/panda_seed1_episode13.pt"
-VARIANTS = {  # name -> PILCOLoss options
-    "env": {"rollout": "env"},
-    "fused": {"rollout": "fused"},
-    "fused compiled": {"rollout": "fused", "compile_policy": True},
+VARIANTS = {  # name -> (the 8fe72b8 policy, PILCOLoss options)
+    "env (8fe72b8)": (True, {"rollout": "env"}),
+    "fused": (False, {"rollout": "fused"}),
+    "fused, stepwise policy": (True, {"rollout": "fused"}),
+    "fused compiled": (False, {"rollout": "fused", "compile_policy": True}),
 }
+BASELINE = "env (8fe72b8)"
 
 
 def panda_data(exp, n: int, seed: int = 0) -> TensorDict:
@@ -191,10 +198,15 @@ def main() -> None:
             f"U={exp.task.action_dim} {config.dtype}, {config.safety} (set-up "
             f"{time.perf_counter() - tic:.0f} s)"
         )
+        stepwise = TensorDictModule(StepwiseRBF(exp.policy), exp.actor.in_keys, exp.actor.out_keys)
+        x = exp.task.initial_distribution(dtype=base.dtype).sample((64,))
+        with torch.no_grad():
+            gap = (stepwise.module(x) - exp.policy(x)).abs().max().item()
+        print(f"  the 8fe72b8 policy against today's: largest action difference {gap:.1e}")
         times = {}
-        for name, kwargs in VARIANTS.items():
+        for name, (old_policy, kwargs) in VARIANTS.items():
             loss = PILCOLoss(
-                exp.actor,
+                stepwise if old_policy else exp.actor,
                 exp.model_env,
                 horizon=config.horizon,
                 mode=config.safety,
@@ -210,12 +222,12 @@ def main() -> None:
             gemm, pointwise = count_ops(step)
             total = gemm + pointwise
             print(
-                f"  {name:15s} {seconds * 1e3:7.1f} ms  (first call {first:5.1f} s)  "
+                f"  {name:22s} {seconds * 1e3:7.1f} ms  (first call {first:5.1f} s)  "
                 f"{gemm / 1e6:6.1f} MFLOP matmul + {pointwise / 1e6:5.1f} M pointwise = "
                 f"{total / seconds / 1e9:5.2f} G/s, {100 * total / seconds / rate:4.1f} % of peak"
             )
         for name in list(VARIANTS)[1:]:
-            print(f"  env / {name} = {times['env'] / times[name]:.2f}x")
+            print(f"  {BASELINE} / {name} = {times[BASELINE] / times[name]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -274,3 +274,34 @@ def test_init_weight_std_scales_the_initial_weights():
     assert wide.weights.std().item() == pytest.approx(0.5, rel=0.05)
     still = RBFPolicy(3, 2, num_centers=8, low=-1.0, high=3.0, init_weight_std=0.0)
     torch.testing.assert_close(still(torch.randn(5, 3)), torch.ones(5, 2))  # the middle
+
+
+@pytest.mark.parametrize("task_name", ["cartpole", "panda"])
+def test_a_bound_policy_over_a_rollout_has_the_values_and_gradients_of_its_calls(task_name):
+    """bind() forms the parameter-only products once; T calls of it give what T calls of the
+    policy give, values and the gradients that add up in the shared products (float64)."""
+    task = get_task(task_name)
+    torch.manual_seed(0)
+    policy = RBFPolicy.for_task(task, num_centers=7, init_weight_std=1.0).double()
+    if policy.feedback is not None:
+        with torch.no_grad():
+            policy.feedback.gain.normal_()
+        policy.feedback.gain.requires_grad_(True)
+    states = task.initial_distribution(dtype=F64).sample((6,)) + torch.randn(
+        6, task.obs_dim, dtype=F64
+    )
+
+    def rollout(act):
+        x, total = states.clone().requires_grad_(True), 0.0
+        for _ in range(5):  # the next state depends on the action, as in a rollout
+            u = act(x)
+            x = x + 0.1 * u.sum(-1, keepdim=True)
+            total = total + (x * x).sum()
+        grads = torch.autograd.grad(total, [*policy.parameters()], allow_unused=True)
+        return total, grads
+
+    called, called_grads = rollout(policy)
+    bound, bound_grads = rollout(policy.bind())
+    torch.testing.assert_close(bound, called, rtol=1e-12, atol=0)
+    for got, want in zip(bound_grads, called_grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)

@@ -5,7 +5,8 @@ symbol (paper)         here
 =====================  ========================================================
 :math:`x_{i,0}`        ``env.reset(tensordict)``: start states, path ids and the
                        reset's flags, exactly as the TorchRL rollout draws them
-:math:`u_{i,t}`        ``policy(x_{i,t})``, the actor's module on the state tensor
+:math:`u_{i,t}`        ``policy(x_{i,t})``, the actor's module on the state tensor (its
+                       ``bind()`` where it has one, e.g. ``RBFPolicy.bind``)
 :math:`x_{i,t+1}`      ``x_{i,t} + f_{path_id}(x_{i,t}, u_{i,t})`` (Eq. 7), the world
                        model's ``bind(path_id)``: the rows' paths are gathered once
 :math:`r, c`           the task's reward and penalty of all ``P T`` next states in one call
@@ -31,6 +32,7 @@ TorchRL rollout.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -160,11 +162,20 @@ class FusedRollout:
             )
         return None
 
-    def _act(self, obs: Tensor, path_id: Tensor) -> Tensor:
-        if self._policy is not None:
-            return self._policy(obs)
-        td = TensorDict(observation=obs, path_id=path_id, batch_size=obs.shape[:1])
-        return self.actor(td).get("action")
+    def _actions(self, dtype: torch.dtype) -> Callable[[Tensor, Tensor], Tensor]:
+        """One rollout's ``(state, path_id) -> action``: a policy module's ``bind(dtype)``
+        where it has one (its parameter-only work done once for the ``T`` steps)."""
+        if self._policy is None:
+            actor = self.actor
+
+            def act(obs: Tensor, path_id: Tensor) -> Tensor:
+                td = TensorDict(observation=obs, path_id=path_id, batch_size=obs.shape[:1])
+                return actor(td).get("action")
+
+            return act
+        bind = getattr(self._policy, "bind", None)
+        policy = self._policy if bind is None else bind(dtype)
+        return lambda obs, path_id: policy(obs)
 
     def _decay(self, obs: Tensor) -> Tensor:
         for transform in self._decays:
@@ -178,9 +189,10 @@ class FusedRollout:
         reset = self.env.reset(tensordict)
         obs, path_id = reset.get("observation"), reset.get("path_id")
         step = base.dynamics(path_id)
+        act = self._actions(obs.dtype)
         actions, raw_next, next_states = [], [], []
         for _ in range(horizon):
-            action = self._act(obs, path_id)
+            action = act(obs, path_id)
             following = step(obs, action)
             obs = self._decay(following)
             actions.append(action)

@@ -31,6 +31,7 @@ says where the goal is and what the gain trades off. Away from the goal the gate
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -117,15 +118,30 @@ class GoalFeedback(nn.Module):
 
     def gate(self, observation: Tensor) -> Tensor:
         """``gamma(x)`` in ``(0, 1]``, shape ``(*batch, 1)``."""
-        return self._gate(self.error(observation))
+        e = self.error(observation)
+        return torch.exp((e * e) @ (-0.5 * self.inv_gate_width.pow(2)).to(e.dtype).unsqueeze(-1))
 
-    def _gate(self, error: Tensor) -> Tensor:
-        return torch.exp(-0.5 * (error * self.inv_gate_width).pow(2).sum(-1, keepdim=True))
+    def bind(
+        self, dtype: torch.dtype | None = None, *, scale: Tensor | float = 1.0
+    ) -> Callable[[Tensor], Tensor]:
+        """``x -> scale * u_fb(x)`` with the gain's and the gate's products formed once.
+
+        Valid while the parameters keep their values (one imagined rollout); differentiable
+        in them. ``dtype``: that of the states (default: the gain's; a float64 state and a
+        float32 gain promote). ``scale``: ``(U,)`` or a number, folded into the gain.
+        """
+        dtype = torch.promote_types(self.gain.dtype, dtype or self.gain.dtype)
+        gain_t = -(self.gain.to(dtype) * torch.as_tensor(scale, dtype=dtype).reshape(-1, 1)).T
+        gate_weights = (-0.5 * self.inv_gate_width.pow(2)).to(dtype).unsqueeze(-1)  # (D, 1)
+
+        def feedback(observation: Tensor) -> Tensor:
+            e = self.error(observation.to(dtype))
+            return torch.exp((e * e) @ gate_weights) * (e @ gain_t)  # (*batch, U)
+
+        return feedback
 
     def forward(self, observation: Tensor) -> Tensor:
-        e = self.error(observation)
-        # (*batch, U); a float64 state and a float32 gain promote
-        return -self._gate(e) * (e[..., None, :] * self.gain).sum(-1)
+        return self.bind(observation.dtype)(observation)
 
 
 def linearise(model, state: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:

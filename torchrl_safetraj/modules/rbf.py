@@ -270,12 +270,13 @@ class RBFPolicy(nn.Module):
     def kernels(self, phi: Tensor) -> Tensor:
         """``k(phi, c_i) = exp(-|phi - c_i|^2 / (2 l^2))`` of every centre, ``(*batch, U, N_c)``.
 
-        ``-|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2``: two
-        GEMMs over all ``U`` networks and no ``(*batch, U, N_c, F)`` tensor of differences,
-        faster forward and backward (docs/benchmarks.md#the-rbf-policys-kernel-sum).
-        Its rounding is about ``eps |phi / l|^2`` (a relative 1.5e-5 of a float32 kernel at
-        ``theta_dot = 15``, ``l = 0.3``); the exponent is clamped at 0, which rounding can
-        exceed. A float64 ``phi`` promotes a float32 policy, as broadcasting would.
+        ``-|phi - c|^2 / (2 l^2) = phi . (c / l^2) - |phi / l|^2 / 2 - |c / l|^2 / 2``: one
+        GEMM of ``[phi, phi^2]`` over all ``U`` networks and no ``(*batch, U, N_c, F)`` tensor
+        of differences, faster forward and backward
+        (docs/benchmarks.md#the-rbf-policys-kernel-sum). Its rounding is about
+        ``eps |phi / l|^2`` (a relative 1.5e-5 of a float32 kernel at ``theta_dot = 15``,
+        ``l = 0.3``); the exponent is clamped at 0, which rounding can exceed. A float64
+        ``phi`` promotes a float32 policy, as broadcasting would.
 
         Args:
             phi: features, ``(*batch, F)``.
@@ -289,14 +290,77 @@ class RBFPolicy(nn.Module):
             (1.0, 1.0)
         """
         dtype = torch.promote_types(phi.dtype, self.centers.dtype)
-        phi, centers = phi.to(dtype), self.centers.to(dtype)
+        return self._kernel_sum(dtype)(phi.to(dtype)).unflatten(-1, self.centers.shape[:2])
+
+    def _kernel_sum(self, dtype: torch.dtype) -> Callable[[Tensor], Tensor]:
+        """``phi -> k(phi, c)`` flattened to ``(*batch, U N_c)``, its GEMM operand formed once."""
+        centers = self.centers.to(dtype)
         inv_sq = self.lengthscale.to(dtype).pow(-2)  # (U, F)
-        scaled_centers = centers * inv_sq.unsqueeze(-2)  # (U, N_c, F)
-        cross = phi @ scaled_centers.flatten(0, 1).T  # (*batch, U N_c)
-        half_sq = 0.5 * (phi * phi) @ inv_sq.T  # (*batch, U)
-        exponent = cross.unflatten(-1, centers.shape[:2]) - half_sq.unsqueeze(-1)
-        exponent = exponent - 0.5 * (scaled_centers * centers).sum(-1)
-        return torch.exp(exponent.clamp_max(0.0))
+        scaled = centers * inv_sq.unsqueeze(-2)  # (U, N_c, F)
+        N_c = centers.shape[1]
+        operand = torch.cat(  # (2F, U N_c): [phi, phi^2] @ operand + bias is the exponent
+            (scaled.flatten(0, 1), (-0.5 * inv_sq).repeat_interleave(N_c, dim=0)), dim=-1
+        ).T
+        bias = -0.5 * (scaled * centers).sum(-1).flatten()  # (U N_c,)
+
+        def kernels(phi: Tensor) -> Tensor:
+            rows = torch.cat((phi, phi * phi), dim=-1).reshape(-1, 2 * phi.shape[-1])
+            exponent = torch.addmm(bias, rows, operand).clamp_max(0.0)
+            return torch.exp(exponent).reshape(*phi.shape[:-1], -1)
+
+        return kernels
+
+    def bind(self, dtype: torch.dtype | None = None) -> Callable[[Tensor], Tensor]:
+        """The policy as a function ``observation -> action`` with its parameter-only work
+        (length-scales, scaled centres, the weights' block matrix, the feedback's gain) done
+        once: what an imagined rollout calls at each of its ``T`` steps.
+
+        Valid while the parameters keep their values; differentiable in them (the gradients
+        of all calls add up in the shared operands). ``policy(x)`` is ``policy.bind()(x)``.
+
+        Args:
+            dtype: the states' dtype (default: the policy's; float64 states promote).
+
+        Examples:
+            >>> policy = RBFPolicy(4, 1, num_centers=10, low=-10.0, high=10.0, init_weight_std=1.0)
+            >>> act, x = policy.bind(), torch.randn(3, 4)
+            >>> torch.equal(act(x), policy(x))
+            True
+        """
+        dtype = torch.promote_types(self.centers.dtype, dtype or self.centers.dtype)
+        kernels = self._kernel_sum(dtype)
+        U, N_c = self.weights.shape
+        eye = torch.eye(U, dtype=dtype, device=self.weights.device)
+        # (U N_c, U): block u holds network u's weights, so one GEMM sums all U networks
+        blocks = (self.weights.to(dtype) * self.fan_in_scale).unsqueeze(-1) * eye.unsqueeze(1)
+        blocks = blocks.flatten(0, 1)
+        scale = self.action_scale.to(dtype)
+        feedback = None
+        if self.feedback is not None:
+            bind = getattr(self.feedback, "bind", None)
+            to_sum = 1.0 / (_SATURATION_SLOPE * scale)  # u_fb in action units, into z
+            if bind is None:
+                feedback = lambda observation: self.feedback(observation) * to_sum  # noqa: E731
+            else:
+                feedback = bind(dtype, scale=to_sum)
+        loc, sin_1, sin_3 = self.action_loc.to(dtype), scale * (9.0 / 8.0), scale / 8.0
+        features, limits = self.features, self.action_limits
+
+        def act(observation: Tensor) -> Tensor:
+            observation = observation.to(dtype)
+            phi = observation if features is None else features(observation)
+            z = kernels(phi) @ blocks  # (*batch, U)
+            if feedback is not None:
+                z = z + feedback(observation)
+            # loc + scale * saturate(z), the coefficients folded into two products
+            action = torch.addcmul(
+                torch.addcmul(loc, torch.sin(z), sin_1), torch.sin(3.0 * z), sin_3
+            )
+            if limits is None:
+                return action
+            return torch.clamp(action, *limits(observation))
+
+        return act
 
     def forward(self, observation: Tensor) -> Tensor:
         if observation.shape[-1] != self.obs_dim:
@@ -304,14 +368,7 @@ class RBFPolicy(nn.Module):
                 f"RBFPolicy: observation must have shape (*batch, {self.obs_dim}), got "
                 f"{tuple(observation.shape)}."
             )
-        phi = observation if self.features is None else self.features(observation)
-        z = (self.kernels(phi) * self.weights).sum(-1) * self.fan_in_scale
-        if self.feedback is not None:
-            z = z + self.feedback(observation) / (_SATURATION_SLOPE * self.action_scale)
-        action = self.action_loc + self.action_scale * saturate(z)
-        if self.action_limits is None:
-            return action
-        return torch.clamp(action, *self.action_limits(observation))
+        return self.bind(observation.dtype)(observation)
 
 
 __all__ = ["RBFPolicy", "saturate"]
