@@ -439,6 +439,14 @@ def _add_plot(commands) -> None:
         metavar="FILE",
         help="PNG to write (default: RUN_DIR/plots.png for one run, else ./safetraj-plots.png)",
     )
+    plot.add_argument(
+        "--calibration",
+        action="store_true",
+        help="draw the reliability plot of the runs' certified bounds instead (each policy's "
+        "violation_bound against its real violation_rate; runs trained with "
+        "--max-violation-prob, 1 to certify without gating) and print their coverage "
+        "(default: RUN_DIR/calibration.png, else ./safetraj-calibration.png)",
+    )
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -645,6 +653,10 @@ def _certify(args: argparse.Namespace) -> Callable[[], int]:
 
 def _plot(args: argparse.Namespace) -> Callable[[], int]:
     runs, default_output = sweep.open_runs(args.run_dirs)  # a sweep folder: its runs
+    if args.calibration:
+        default_output = default_output.with_name(
+            default_output.name.replace("plots", "calibration")
+        )
     output = default_output if args.output is None else args.output
     if output.suffix.lower() != ".png":
         raise ValueError(f"--output must be a .png file, got {output}.")
@@ -653,6 +665,17 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
         run.check_metrics_columns()  # another version's metrics.csv: one line, no plot
         if not run.read_metrics():
             raise ValueError(f"run folder {run.path} has no finished episode to plot yet.")
+    if args.calibration:
+        from torchrl_safetraj.trainers import calibration
+
+        points = calibration.calibration_points(runs)
+
+        def execute() -> int:
+            print(calibration.calibration_summary(points))
+            print(f"plot: {calibration.plot_calibration(points, output)}")
+            return 0
+
+        return execute
     from torchrl_safetraj.trainers.plots import plot_runs
 
     def execute() -> int:

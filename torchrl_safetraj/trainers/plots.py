@@ -5,7 +5,9 @@ over its runs (seeds) and a band of one standard deviation (and the min-max rang
 (b) the number of constraint-violating trajectories per episode, summed over the runs: one
 bar per experiment, side by side;
 (c) the ``success_rate`` and ``violation_rate`` of the policy each episode ran, on its
-evaluation rollouts, mean over the runs (random episodes have none).
+evaluation rollouts, mean over the runs (random episodes have none), and with the deployment
+gate the certified ``violation_bound`` of the update's policy beside them
+(:mod:`.calibration` compares the two policy by policy).
 Runs are grouped by experiment name (``<task>-<safety>`` by default), so
 ``safetraj plot runs/*`` (or a ``safetraj sweep`` folder) compares the safety modes like the
 paper does. Episode ticks are integers; a series of one episode is drawn as a marker (with
@@ -91,6 +93,11 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
             rate = _mean_over_runs(rates)
             label = f"{name}: {column.replace('_', ' ')}"
             ax_rate.plot(episodes, rate, style, color=color, marker="o", ms=3, label=label)
+        _, bounds = episode_table(members, "violation_bound")
+        if not np.isnan(bounds).all():  # a gated run: the bound beside the real rate
+            bound = _mean_over_runs(bounds)
+            label = f"{name}: violation bound"
+            ax_rate.plot(episodes, bound, ":", color=color, marker="x", ms=4, label=label)
         _, margins = episode_table(members, "min_margin")
         closest = np.full(margins.shape[1], np.nan)
         seen = ~np.isnan(margins).all(0)
