@@ -77,7 +77,15 @@ def calibration_points(runs: Sequence[RunDir]) -> list[CalibrationPoint]:
 
 
 def coverage(points: Sequence[CalibrationPoint]) -> float:
-    """The fraction of ``points`` whose real rate is at or below the bound."""
+    """The fraction of ``points`` whose real rate is at or below the bound.
+
+    Examples:
+        >>> pairs = [(0.5, 0.2), (0.1, 0.3), (0.2, 0.2)]  # (bound, real rate)
+        >>> points = [CalibrationPoint("cartpole-none", 0, i, b, r, 100)
+        ...           for i, (b, r) in enumerate(pairs)]
+        >>> [p.covered for p in points], round(coverage(points), 3)
+        ([True, False, True], 0.667)
+    """
     return sum(point.covered for point in points) / len(points)
 
 
