@@ -13,9 +13,7 @@ import torch
 from torch import Tensor, nn
 
 from torchrl_safetraj.modules import RBFPolicy
-from torchrl_safetraj.modules.rbf import saturate
-
-_SATURATION_SLOPE = 1.5
+from torchrl_safetraj.modules.rbf import _SATURATION_SLOPE, saturate
 
 
 class StepwiseRBF(nn.Module):

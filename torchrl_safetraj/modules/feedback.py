@@ -119,7 +119,11 @@ class GoalFeedback(nn.Module):
     def gate(self, observation: Tensor) -> Tensor:
         """``gamma(x)`` in ``(0, 1]``, shape ``(*batch, 1)``."""
         e = self.error(observation)
-        return torch.exp((e * e) @ (-0.5 * self.inv_gate_width.pow(2)).to(e.dtype).unsqueeze(-1))
+        return torch.exp((e * e) @ self._gate_weights(e.dtype))
+
+    def _gate_weights(self, dtype: torch.dtype) -> Tensor:
+        """``-1 / (2 w^2)``, ``(D, 1)``: ``gamma = exp((e * e) @ weights)``."""
+        return (-0.5 * self.inv_gate_width.pow(2)).to(dtype).unsqueeze(-1)
 
     def bind(
         self, dtype: torch.dtype | None = None, *, scale: Tensor | float = 1.0
@@ -132,7 +136,7 @@ class GoalFeedback(nn.Module):
         """
         dtype = torch.promote_types(self.gain.dtype, dtype or self.gain.dtype)
         gain_t = -(self.gain.to(dtype) * torch.as_tensor(scale, dtype=dtype).reshape(-1, 1)).T
-        gate_weights = (-0.5 * self.inv_gate_width.pow(2)).to(dtype).unsqueeze(-1)  # (D, 1)
+        gate_weights = self._gate_weights(dtype)
 
         def feedback(observation: Tensor) -> Tensor:
             e = self.error(observation.to(dtype))
