@@ -27,10 +27,12 @@ from torchrl_safetraj._extras import MissingExtraError, require_app
 require_app()  # without the [app] extra: one line naming it (SystemExit), not a traceback
 
 from torchrl_safetraj.modules.rbf import CENTER_SPREADS  # noqa: E402
+from torchrl_safetraj.safety.shield import HORIZON, NUM_PATHS, THRESHOLD  # noqa: E402
 from torchrl_safetraj.tasks import TASKS, Recipe, get_task  # noqa: E402
 from torchrl_safetraj.trainers import setup, sweep  # noqa: E402
 from torchrl_safetraj.trainers.config import (  # noqa: E402
     DTYPES,
+    GATE_FALLBACKS,
     GP_MEANS,
     LOGGERS,
     RECIPE_FIELDS,
@@ -52,6 +54,7 @@ _CHOICES = {
     "world_model": WORLD_MODELS,
     "gp_mean": GP_MEANS,
     "center_spread": CENTER_SPREADS,
+    "gate_fallback": GATE_FALLBACKS,
 }
 
 
@@ -95,7 +98,7 @@ OPTION_GROUPS: dict[str, tuple[str, ...]] = {
         "goal_feedback",
         "compile_policy",
     ),
-    "safety at deployment": ("max_violation_prob", "shield*", "certify*"),
+    "safety at deployment": ("max_violation_prob", "gate_fallback", "shield*", "certify*"),
     "output": (
         "output_dir",
         "name",
@@ -278,16 +281,17 @@ def _add_evaluate(commands) -> None:
         "(docs/safety.md); prints each episode's interventions",
     )
     evaluate.add_argument(
-        "--shield-horizon", type=int, default=10, metavar="H",
-        help="the shield's look-ahead in steps (default: 10)",
+        "--shield-horizon", type=int, default=HORIZON, metavar="H",
+        help=f"the shield's look-ahead in steps (default: {HORIZON})",
     )  # fmt: skip
     evaluate.add_argument(
-        "--shield-paths", type=int, default=64, metavar="M",
-        help="the shield's model paths per look-ahead (default: 64)",
+        "--shield-paths", type=int, default=NUM_PATHS, metavar="M",
+        help=f"the shield's model paths per look-ahead (default: {NUM_PATHS})",
     )  # fmt: skip
     evaluate.add_argument(
-        "--shield-threshold", type=float, default=0.05, metavar="P",
-        help="the predicted violation probability above which the shield acts (default: 0.05)",
+        "--shield-threshold", type=float, default=THRESHOLD, metavar="P",
+        help="the predicted violation probability above which the shield acts (default: "
+        f"{THRESHOLD})",
     )  # fmt: skip
 
 

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from torchrl_safetraj.safety import DeploymentGate
+from torchrl_safetraj.safety import DeploymentGate, SafetyShield
 
 F64 = torch.float64
 
@@ -89,6 +89,43 @@ def test_a_threshold_of_one_certifies_every_policy_and_holds_none_back(box_task,
     decision = gate.decide()
     assert decision.certificate.violations == 200 and decision.bound == 1.0
     assert decision.deployed == "learned" and _action(gate).item() == 1.0
+
+
+def test_a_shielded_fallback_runs_the_held_back_policy_behind_the_shield(box_task, make_linear_gp):
+    """A push of 1 from x = 0.3 at rest crosses x = 0.5 within the shield's 10 steps: the
+    held-back policy runs shielded (the backup action where it intervenes); a certified one
+    runs free, with the shield's keys written as idle."""
+    actor = TensorDictModule(_Push(1.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(200, 2, dtype=F64)])  # the certificates' 200 paths
+    look_ahead = make_linear_gp([torch.zeros(8, 2, dtype=F64)])  # the shield's 8 (a mock each)
+    shield = SafetyShield(actor, look_ahead, box_task, horizon=10, num_paths=8)
+    gate = DeploymentGate(
+        actor, model, box_task, max_violation_prob=0.05, rollouts=200, horizon=20, fallback=shield
+    )
+    assert gate.out_keys == ["action", "shield_intervened", "violation_prob"]
+    held = gate.decide()
+    assert held.deployed == "shielded" and held.certificate.violations == 200
+    assert look_ahead.draws == 1  # fresh look-ahead paths for the episode
+    at = TensorDict(observation=torch.tensor([0.3, 0.0], dtype=F64))
+    out = gate(at.clone())
+    assert out["shield_intervened"].tolist() == [True]
+    assert torch.equal(out["action"], box_task.backup_action(at["observation"]))
+    far = gate(TensorDict(observation=torch.tensor([-0.45, 0.0], dtype=F64)))
+    assert far["shield_intervened"].tolist() == [False] and far["action"].item() == 1.0
+
+    with torch.no_grad():
+        actor.module.push.fill_(0.0)
+    assert gate.decide().deployed == "learned"
+    free = gate(at.clone())
+    assert free["action"].item() == 0.0 and free["shield_intervened"].tolist() == [False]
+    assert free["violation_prob"].item() == 0.0  # idle: the shield did not look ahead
+
+
+def test_a_fallback_that_is_not_a_shield_is_refused(box_task, make_linear_gp):
+    actor = TensorDictModule(_Push(0.0), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(4, 2, dtype=F64)])
+    with pytest.raises(ValueError, match="fallback must be a SafetyShield around the actor"):
+        DeploymentGate(actor, model, box_task, max_violation_prob=0.1, fallback=actor)
 
 
 def _borderline_gate(box_task, make_linear_gp, seed):

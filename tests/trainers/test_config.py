@@ -166,6 +166,10 @@ def test_names_and_paths():
         ({"max_violation_prob": 1.5}, r"max_violation_prob must be a probability in \(0, 1\]"),
         ({"max_violation_prob": 0.0}, r"max_violation_prob must be a probability in \(0, 1\]"),
         ({"eval_episodes": 0}, r"eval_episodes must be an integer >= 1, got 0"),
+        ({"gate_fallback": "brake"}, r"unknown gate_fallback 'brake'; choose one of: certified"),
+        ({"gate_fallback": "shielded"}, r"gate_fallback 'shielded' is what the deployment gate"),
+        ({"shield_threshold": 1.5}, r"shield_threshold must be a probability in \[0, 1\]"),
+        ({"shield_horizon": 0}, r"shield_horizon must be an integer >= 1, got 0"),
     ],
 )
 def test_validation_names_field_and_value(overrides, message):

@@ -659,6 +659,24 @@ def test_a_certify_only_run_trains_as_the_ungated_run_and_scores_on_its_eval_epi
     assert {r["violation_rate"] for r in policy_rows} <= {0.0, 1 / 3, 2 / 3, 1.0}
 
 
+def test_a_gate_with_a_shielded_fallback_runs_each_held_back_policy_shielded(tmp_path):
+    """No bound meets 1e-6: every policy episode runs the update's policy behind the shield,
+    which brakes exactly at the steps it counts."""
+    config = tiny_config(tmp_path, max_violation_prob=1e-6, gate_fallback="shielded", safety="none")
+    session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)
+    rows = session.train()
+    policy_rows = [r for r in rows if r["phase"] == "policy"]
+    assert [r["deployed"] for r in policy_rows] == ["shielded"] * len(policy_rows)
+    data = session.exp.replay_buffer[:]
+    intervened = data["shield_intervened"][:, 0]
+    counts = [int(part.sum()) for part in torch.split(intervened, [r["env_steps"] for r in rows])]
+    assert [r["interventions"] for r in rows] == counts and counts[0] == 0
+    assert sum(counts) == session.exp.gate.fallback.interventions > 0  # it acted on this seed
+    obs, act = data["observation"], data["action"]
+    brake = session.exp.task.backup_action(obs.double())
+    assert bool(torch.isclose(act.double(), brake, atol=1e-5)[intervened].all())
+
+
 def test_a_shielded_run_brakes_exactly_where_the_shield_intervened(tmp_path):
     config = tiny_config(tmp_path, shield=True, safety="none")
     session = Run(config, RunDir.create(config.run_dir, config), eval_episodes=1)

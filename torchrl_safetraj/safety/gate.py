@@ -14,7 +14,14 @@ backup_action`): an initial policy is not safe by itself.
 ``"learned"``               the update's policy: its bound is ``<= max_violation_prob``
 ``"certified"``             the last policy whose bound was (a copy the gate keeps)
 ``"backup"``                ``task.backup_action(x)`` at every step (no policy certified)
+``"shielded"``              with a ``fallback`` shield, in place of the two above: the
+                            update's policy behind the shield (fresh paths of the model)
 ==========================  ============================================================
+
+A gate that holds the update's policy back runs something the search has seen before, so the
+next model learns little from that episode. The shielded fallback runs the update's own
+policy and lets a :class:`~torchrl_safetraj.safety.SafetyShield` brake the steps it predicts
+unsafe: certified policies run free, and uncertified ones still bring their own data.
 
 The search goes on from the update's policy either way: the gate chooses what runs on the
 robot, not what the optimiser starts from. ``max_violation_prob=1`` certifies every policy and
@@ -67,6 +74,11 @@ class DeploymentGate(nn.Module):
         horizon: ``T`` (default: the task's).
         dtype: the pipeline dtype (default: the model's).
         sample_kwargs: extra arguments of ``model.sample_paths``.
+        fallback: optional :class:`~torchrl_safetraj.safety.SafetyShield` around ``actor``:
+            what an episode runs when the update's policy fails its certificate (instead of
+            the last certified policy or the backup action); its paths are drawn afresh at
+            each decision that deploys it. Steps of the other choices write the shield's
+            outputs as :meth:`idle`, so every episode carries the same keys.
         seed: if given, decision ``i`` (from 0) draws its paths and start states from
             ``torch.manual_seed(seed + i)`` inside :func:`torch.random.fork_rng`: the global
             random stream is left as it was, so a run with a gate draws every path of its
@@ -112,6 +124,7 @@ class DeploymentGate(nn.Module):
         horizon: int | None = None,
         dtype: torch.dtype | None = None,
         sample_kwargs: dict | None = None,
+        fallback: TensorDictModuleBase | None = None,
         seed: int | None = None,
     ) -> None:
         super().__init__()
@@ -140,10 +153,18 @@ class DeploymentGate(nn.Module):
         self.certified_actor = copy.deepcopy(actor)  # holds the last certified parameters
         self.has_certified = False
         self.deployed = "learned"
+        if fallback is not None and not (
+            hasattr(fallback, "idle") and hasattr(fallback, "resample")
+        ):
+            raise ValueError(
+                "DeploymentGate: fallback must be a SafetyShield around the actor (with idle() "
+                f"and resample()), got {type(fallback).__name__}."
+            )
+        self.fallback = fallback
         self.seed = seed
         self.decisions = 0  # decisions made, the offset of the next one's seed
-        self.in_keys = actor.in_keys
-        self.out_keys = actor.out_keys
+        self.in_keys = actor.in_keys if fallback is None else fallback.in_keys
+        self.out_keys = actor.out_keys if fallback is None else fallback.out_keys
 
     def decide(self) -> GateDecision:
         """Certifies the actor's current parameters under the model (fresh paths), keeps a copy
@@ -159,17 +180,28 @@ class DeploymentGate(nn.Module):
             self.certified_actor.load_state_dict(self.actor.state_dict())
             self.has_certified = True
             self.deployed = "learned"
+        elif self.fallback is not None:
+            self.fallback.resample()
+            self.deployed = "shielded"
         else:
             self.deployed = "certified" if self.has_certified else "backup"
         return GateDecision(self.deployed, certificate)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.deployed == "learned":  # a Python string, set once per episode
-            return self.actor(tensordict)
-        if self.deployed == "certified":
-            return self.certified_actor(tensordict)
-        observation = tensordict.get(self.in_keys[0])
-        return tensordict.set(self.out_keys[0], self.task.backup_action(observation))
+        if self.deployed == "shielded":  # a Python string, set once per episode
+            return self.fallback(tensordict)
+        if self.deployed == "learned":
+            tensordict = self.actor(tensordict)
+        elif self.deployed == "certified":
+            tensordict = self.certified_actor(tensordict)
+        else:
+            observation = tensordict.get(self.actor.in_keys[0])
+            tensordict.set(self.actor.out_keys[0], self.task.backup_action(observation))
+        return self.idle(tensordict)
+
+    def idle(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The fallback shield's outputs of a step it did not decide on (none without one)."""
+        return tensordict if self.fallback is None else self.fallback.idle(tensordict)
 
     def get_extra_state(self) -> dict:
         return {

@@ -43,6 +43,9 @@ from torchrl_safetraj.models.world_model import PathwiseWorldModel
 from torchrl_safetraj.safety._checks import check_count
 from torchrl_safetraj.tasks.base import Task
 
+#: the shield's defaults: look-ahead steps ``H``, paths ``M`` and threshold.
+HORIZON, NUM_PATHS, THRESHOLD = 10, 64, 0.05
+
 
 class SafetyShield(TensorDictModuleBase):
     """A policy wrapped in an ``H``-step look-ahead on ``M`` function samples of a world model.
@@ -153,9 +156,9 @@ class SafetyShield(TensorDictModuleBase):
         model: nn.Module,
         task: Task,
         *,
-        horizon: int = 10,
-        num_paths: int = 64,
-        threshold: float = 0.05,
+        horizon: int = HORIZON,
+        num_paths: int = NUM_PATHS,
+        threshold: float = THRESHOLD,
         dtype: torch.dtype | None = None,
         sample_kwargs: dict | None = None,
     ) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.modules.rbf import CENTER_SPREADS
+from torchrl_safetraj.safety.shield import HORIZON, NUM_PATHS, THRESHOLD
 from torchrl_safetraj.tasks import BASE, Task, get_task
 from torchrl_safetraj.trainers.evaluate import EVAL_EPISODES
 
@@ -25,6 +26,7 @@ LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
 WORLD_MODELS = ("gp", "ensemble")
 GP_MEANS = ("zero", "linear")
+GATE_FALLBACKS = ("certified", "shielded")
 
 #: Options a recipe sets (:data:`~torchrl_safetraj.tasks.recipe.BASE`): a run's ``None`` takes
 #: the value of its task's recipe.
@@ -93,7 +95,11 @@ class TrainConfig:
     reward_width_updates: int | None = None  #: updates, from the first, that start wide.
     # -- safety at deployment ------------------------------------------------------------
     max_violation_prob: float | None = None  #: gate: run a policy if its bound <= it; 1: certify.
+    gate_fallback: str = "certified"  #: held back: run the last "certified" one, or it "shielded".
     shield: bool = False  #: run the policy episodes behind a SafetyShield (docs/safety.md).
+    shield_horizon: int = HORIZON  #: the shield's look-ahead in steps (H).
+    shield_paths: int = NUM_PATHS  #: the shield's model paths per look-ahead (M).
+    shield_threshold: float = THRESHOLD  #: predicted violation probability it acts above.
     # -- output ------------------------------------------------------------------------
     output_dir: str = "runs"  #: parent folder of the run folder.
     name: str | None = None  #: experiment name, W&B group (default: "<task>-<safety>").
@@ -173,6 +179,18 @@ class TrainConfig:
         _choice("dtype", self.dtype, DTYPES)
         _choice("world_model", self.world_model, WORLD_MODELS)
         _choice("gp_mean", self.gp_mean, GP_MEANS)
+        _choice("gate_fallback", self.gate_fallback, GATE_FALLBACKS)
+        if self.gate_fallback != "certified" and self.max_violation_prob is None:
+            raise ValueError(
+                f"gate_fallback {self.gate_fallback!r} is what the deployment gate runs for a "
+                "policy it holds back; set max_violation_prob (--max-violation-prob EPS) too."
+            )
+        _integer("shield_horizon", self.shield_horizon, 1)
+        _integer("shield_paths", self.shield_paths, 1)
+        if not _is_number(self.shield_threshold) or not 0 <= self.shield_threshold <= 1:
+            raise ValueError(
+                f"shield_threshold must be a probability in [0, 1], got {self.shield_threshold!r}."
+            )
         for name, minimum in (
             ("seed", 0),
             ("episodes", 1),
@@ -351,6 +369,7 @@ def _integer(name: str, value: Any, minimum: int) -> None:
 
 __all__ = [
     "DTYPES",
+    "GATE_FALLBACKS",
     "GP_MEANS",
     "LOGGERS",
     "NONE_MEANS_OFF",

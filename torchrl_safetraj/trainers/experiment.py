@@ -118,8 +118,16 @@ def build(config: TrainConfig) -> Experiment:
         compile_policy=config.compile_policy,
     )
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    shield_options = {
+        "horizon": config.shield_horizon,
+        "num_paths": config.shield_paths,
+        "threshold": config.shield_threshold,
+    }
     gate = None
     if config.max_violation_prob is not None:
+        fallback = None
+        if config.gate_fallback == "shielded":
+            fallback = make_shield(actor, world_model, task, **shield_options)
         gate = DeploymentGate(
             actor,
             model,
@@ -128,10 +136,11 @@ def build(config: TrainConfig) -> Experiment:
             horizon=config.horizon,
             dtype=world_model.dtype,
             sample_kwargs=world_model.sample_kwargs,
+            fallback=fallback,
             seed=config.seed + GATE_SEED_OFFSET,
         )
     deployed = actor if gate is None else gate
-    shield = make_shield(deployed, world_model, task) if config.shield else None
+    shield = make_shield(deployed, world_model, task, **shield_options) if config.shield else None
     collector = Collector(
         env,
         WarmupPolicy(
