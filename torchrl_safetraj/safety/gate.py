@@ -31,7 +31,9 @@ real violation rate, to measure the bound's coverage (docs/safety.md#calibration
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -79,10 +81,11 @@ class DeploymentGate(nn.Module):
             the last certified policy or the backup action); its paths are drawn afresh at
             each decision that deploys it. Steps of the other choices write the shield's
             outputs as :meth:`idle`, so every episode carries the same keys.
-        seed: if given, decision ``i`` (from 0) draws its paths and start states from
-            ``torch.manual_seed(seed + i)`` inside :func:`torch.random.fork_rng`: the global
-            random stream is left as it was, so a run with a gate draws every path of its
-            updates as the same run without one; ``None`` draws from the global stream.
+        seed: if given, decision ``i`` (from 0) draws its paths and start states, and the
+            fallback's paths, from ``torch.manual_seed(seed + i)`` inside
+            :func:`torch.random.fork_rng`: the global random stream is left as it was, so a
+            run with a gate draws every path of its updates as the same run without one;
+            ``None`` draws from the global stream.
 
     ``forward(tensordict)`` is the policy the real episode runs: what the last
     :meth:`decide` deployed (the actor before any decision). The kept copy and the decision are
@@ -169,23 +172,29 @@ class DeploymentGate(nn.Module):
     def decide(self) -> GateDecision:
         """Certifies the actor's current parameters under the model (fresh paths), keeps a copy
         if they pass, and sets what :meth:`forward` runs until the next decision."""
-        if self.seed is None:
+        with self._draws():
             certificate = self.certify(self.actor)
-        else:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed + self.decisions)
-                certificate = self.certify(self.actor)
+            if certificate.bound <= self.max_violation_prob:
+                self.certified_actor.load_state_dict(self.actor.state_dict())
+                self.has_certified = True
+                self.deployed = "learned"
+            elif self.fallback is not None:
+                self.fallback.resample()
+                self.deployed = "shielded"
+            else:
+                self.deployed = "certified" if self.has_certified else "backup"
         self.decisions += 1
-        if certificate.bound <= self.max_violation_prob:
-            self.certified_actor.load_state_dict(self.actor.state_dict())
-            self.has_certified = True
-            self.deployed = "learned"
-        elif self.fallback is not None:
-            self.fallback.resample()
-            self.deployed = "shielded"
-        else:
-            self.deployed = "certified" if self.has_certified else "backup"
         return GateDecision(self.deployed, certificate)
+
+    @contextlib.contextmanager
+    def _draws(self) -> Iterator[None]:
+        """The random stream of one decision: ``seed + i`` of its own, or the global one."""
+        if self.seed is None:
+            yield
+            return
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed + self.decisions)
+            yield
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.deployed == "shielded":  # a Python string, set once per episode
