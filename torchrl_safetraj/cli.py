@@ -326,9 +326,10 @@ def _add_sweep(commands) -> None:
     ``--seeds`` several seeds."""
     sweep = commands.add_parser(
         "sweep",
-        help="run the runs of several safety modes and seeds at once, on Ray",
-        description="Runs one `safetraj train` run per safety mode and seed as Ray tasks (one "
-        "CPU each), writing the run folders OUTPUT_DIR/<task>-<safety>-seed<S>, "
+        help="run the runs of several safety modes and seeds (and variants) at once, on Ray",
+        description="Runs one `safetraj train` run per safety mode and seed (and per variant "
+        "of --variants) as Ray tasks (one CPU each), writing the run folders "
+        "OUTPUT_DIR/<task>-<safety>-seed<S> (<variant>-<safety>-seed<S>), "
         "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
         conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
     )
@@ -376,6 +377,14 @@ def _add_sweep(commands) -> None:
         help="YAML file of train options; command-line options override it",
     )
     sweep.add_argument(
+        "--variants",
+        type=Path,
+        metavar="FILE",
+        help="YAML file of named variants, name: {option: value, ...} ({} for the options as "
+        "given): every variant runs every mode and seed, as the experiment <name>-<safety>; "
+        "an ablation switches one option off per variant (examples/ablation.yaml)",
+    )
+    sweep.add_argument(
         "--address",
         metavar="ADDRESS",
         help="Ray cluster to run on: auto or HOST:PORT (default: a local Ray on this machine)",
@@ -413,6 +422,7 @@ def _sweep(args: argparse.Namespace) -> Callable[[], int]:
         seeds=sweep.parse_seeds(args.seeds),
         output_dir=args.output_dir,
         resume=args.resume,
+        variants=None if args.variants is None else setup.read_variants_file(args.variants),
     )
     shutdown = sweep.connect(args.address)
     output_dir = Path(os.path.abspath(args.output_dir))

@@ -23,6 +23,7 @@ from torchrl_safetraj.tasks import get_task
 from torchrl_safetraj.trainers import plots
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.run_dir import RunDir
+from torchrl_safetraj.trainers.setup import read_variants_file
 from torchrl_safetraj.trainers.sweep import (
     NO_RAY,
     SUMMARY_COLUMNS,
@@ -31,6 +32,8 @@ from torchrl_safetraj.trainers.sweep import (
     plan_sweep,
     run_summary,
 )
+
+EXAMPLES = Path(__file__).parents[2] / "examples"
 
 TINY_OPTIONS = dict(
     policy_steps=2, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20, wandb="disabled"
@@ -227,6 +230,70 @@ def assert_one_line_error(capsys, argv, message: str) -> None:
 def test_bad_sweep_options(capsys, tmp_path, extra, message):
     assert_one_line_error(capsys, ["sweep", "--output-dir", str(tmp_path / "s"), *extra], message)
     assert list(tmp_path.iterdir()) == []  # nothing created
+
+
+def write_variants(path, text: str):
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("a: {seed: 3}\n", "variant 'a' sets seed, which the sweep itself sets"),
+        ("a: {num-path: 3}\n", "variant 'a' has unknown option(s) num_path; valid ones are"),
+        ("a: [1, 2]\n", "variant 'a' must be a mapping of option: value"),
+        ("", "names no variant"),
+        ("a: {episodes: 0}\n", "episodes must be an integer >= 1, got 0"),
+    ],
+)
+def test_bad_variants_are_refused_before_anything_runs(capsys, tmp_path, text, message):
+    variants = write_variants(tmp_path / "variants.yaml", text)
+    out = tmp_path / "s"
+    argv = ["sweep", "--seeds", "0", "--output-dir", str(out), "--variants", variants]
+    assert_one_line_error(capsys, argv, message)
+    assert not out.exists()  # nothing created
+
+
+def test_variants_run_every_mode_and_seed_as_experiments_of_their_own(tmp_path):
+    variants = {"default": {}, "no-feedback": {"goal_feedback": False, "num_paths": 8}}
+    plan = plan_sweep(
+        {"episodes": 2},
+        safety=["rejection", "none"],
+        seeds=[0, 1],
+        output_dir=str(tmp_path),
+        resume=False,
+        variants=variants,
+    )
+    assert [p.config.run_name for p in plan] == [
+        f"{variant}-{mode}-seed{seed}"
+        for variant in variants
+        for mode in ("rejection", "none")
+        for seed in (0, 1)
+    ]
+    for p in plan:  # the variant's options over the sweep's, the recipe's elsewhere
+        changed = p.config.experiment.startswith("no-feedback")
+        assert p.config.episodes == 2 and p.config.goal_feedback is not changed
+        assert p.config.num_paths == (8 if changed else 256)
+    with pytest.raises(ValueError, match="--name gives every run the same experiment name"):
+        plan_sweep(
+            {"name": "x"}, safety=["none"], seeds=[0], output_dir=str(tmp_path), resume=False,
+            variants=variants,
+        )  # fmt: skip
+
+
+def test_the_ablation_example_plans_over_the_cartpole(tmp_path):
+    variants = read_variants_file(EXAMPLES / "ablation.yaml")
+    plan = plan_sweep(
+        {"task": "cartpole"},
+        safety=["rejection"],
+        seeds=[0],
+        output_dir=str(tmp_path),
+        resume=False,
+        variants=variants,
+    )
+    assert len(plan) == len(variants) >= 10 and "default" in variants and "paper" in variants
+    assert {p.config.recipe for p in plan} == {"default", "paper"}
 
 
 def test_existing_or_foreign_run_folders(capsys, tmp_path):

@@ -36,18 +36,53 @@ def read_config_file(path: str | Path) -> dict:
     Raises:
         ValueError: if the file cannot be read or is not a mapping.
     """
+    data = _read_mapping(path, "config file", "a mapping of option: value")
+    return {str(key).replace("-", "_"): value for key, value in data.items()}
+
+
+def _read_mapping(path: str | Path, what: str, shape: str) -> dict:
+    """The YAML mapping in ``path`` (``{}`` for an empty file)."""
     try:
         with open(path) as f:
             data = yaml.safe_load(f)
     except OSError as err:
-        raise ValueError(f"cannot read config file {path}: {err.strerror}.") from None
+        raise ValueError(f"cannot read {what} {path}: {err.strerror}.") from None
     except yaml.YAMLError as err:
         problem = str(err).splitlines()[0]
-        raise ValueError(f"config file {path} is not valid YAML: {problem}.") from None
+        raise ValueError(f"{what} {path} is not valid YAML: {problem}.") from None
     data = {} if data is None else data
     if not isinstance(data, dict):
-        raise ValueError(f"config file {path} must hold a mapping of option: value.")
-    return {str(key).replace("-", "_"): value for key, value in data.items()}
+        raise ValueError(f"{what} {path} must hold {shape}.")
+    return data
+
+
+def read_variants_file(path: str | Path) -> dict[str, dict]:
+    """The variants of a YAML file: ``name: {option: value, ...}`` (an empty mapping: the
+    sweep's options as they are), options with dashes or underscores.
+
+    Raises:
+        ValueError: if the file cannot be read, is not such a mapping, or is empty.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
+        ...     _ = f.write("default: {}\\nno-feedback: {goal-feedback: false}\\n")
+        >>> read_variants_file(f.name)
+        {'default': {}, 'no-feedback': {'goal_feedback': False}}
+    """
+    data = _read_mapping(path, "variants file", "a mapping of name: {option: value}")
+    if not data:
+        raise ValueError(f"variants file {path} names no variant; write name: {{option: value}}.")
+    variants = {}
+    for name, options in data.items():
+        options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ValueError(
+                f"variants file {path}: variant {name!r} must be a mapping of option: value "
+                f"(or {{}} for the sweep's options as they are), got {options!r}."
+            )
+        variants[str(name)] = {str(key).replace("-", "_"): value for key, value in options.items()}
+    return variants
 
 
 def prepare_train(
@@ -118,4 +153,4 @@ def prepare_train(
     return config, run, True
 
 
-__all__ = ["RESUMABLE", "prepare_train", "read_config_file"]
+__all__ = ["RESUMABLE", "prepare_train", "read_config_file", "read_variants_file"]

@@ -1,4 +1,5 @@
-"""``safetraj sweep``: a grid of ``safetraj train`` runs (safety modes x seeds) as Ray tasks.
+"""``safetraj sweep``: a grid of ``safetraj train`` runs (safety modes x seeds, and optionally
+named variants of the options: an ablation) as Ray tasks.
 
 Every run of the grid is one Ray task (by default one CPU and one torch thread) that runs
 exactly what ``safetraj train`` runs, in the same run folder, so any run can be inspected, plotted,
@@ -10,7 +11,8 @@ have this package installed.
 ================================  ===========================================================
 ``OUTPUT_DIR/``                   what it holds
 ================================  ===========================================================
-``<experiment>-seed<S>/``         one run folder per safety mode and seed (:mod:`.run_dir`)
+``<experiment>-seed<S>/``         one run folder per safety mode and seed (:mod:`.run_dir`);
+                                  with ``--variants``, per variant too
 ``summary.csv``                   one row per run (:data:`SUMMARY_COLUMNS`), rewritten as
                                   each run ends
 ``plots.png``                     the paper's panels over all runs (:func:`.plots.plot_runs`)
@@ -105,8 +107,18 @@ class PlannedRun:
         return RunDir(self.config.run_dir)
 
 
+#: options a variant may not set: the sweep's own dimensions and folders.
+VARIANT_FIXED = ("safety", "seed", "name", "output_dir")
+
+
 def plan_sweep(
-    options: dict, *, safety: Sequence[str], seeds: Sequence[int], output_dir: str, resume: bool
+    options: dict,
+    *,
+    safety: Sequence[str],
+    seeds: Sequence[int],
+    output_dir: str,
+    resume: bool,
+    variants: dict[str, dict] | None = None,
 ) -> list[PlannedRun]:
     """Validates the grid and decides each run's action; reads files, writes nothing.
 
@@ -116,10 +128,15 @@ def plan_sweep(
         seeds: the seeds.
         output_dir: the sweep folder; run folders are ``output_dir/<experiment>-seed<S>``.
         resume: continue unfinished runs instead of refusing existing run folders.
+        variants: optional ``name -> options``: each variant runs every mode and seed with
+            its options over ``options``, as the experiment ``<name>-<safety>`` (an ablation:
+            one variant per switch). ``None``: one grid of ``options``, experiments named
+            ``<task>-<safety>``.
 
     Raises:
         ValueError: on a bad option, an existing run folder without ``resume``, or a run
-            folder trained with other options, naming the folder and the option.
+            folder trained with other options, naming the folder and the option; a variant
+            that sets one of :data:`VARIANT_FIXED`, or variants with ``--name``.
 
     Examples:
         >>> import tempfile
@@ -130,21 +147,39 @@ def plan_sweep(
         >>> [(p.config.run_name, p.action) for p in plan]  # doctest: +NORMALIZE_WHITESPACE
         [('cartpole-penalty-seed0', 'start'), ('cartpole-penalty-seed1', 'start'),
          ('cartpole-none-seed0', 'start'), ('cartpole-none-seed1', 'start')]
+        >>> plan = plan_sweep(
+        ...     {}, safety=["rejection"], seeds=[0], output_dir=tempfile.mkdtemp(), resume=False,
+        ...     variants={"default": {}, "no-feedback": {"goal_feedback": False}},
+        ... )
+        >>> [(p.config.run_name, p.config.goal_feedback) for p in plan]
+        [('default-rejection-seed0', True), ('no-feedback-rejection-seed0', False)]
     """
     if len(set(safety)) < len(safety):
         raise ValueError("--safety: a mode is given twice; give each mode once.")
-    if options.get("name") is not None and len(safety) > 1:
+    if options.get("name") is not None and (len(safety) > 1 or variants is not None):
         raise ValueError(
-            "--name gives every run the same experiment name, so the safety modes of a seed "
-            "would share a run folder; leave --name out (runs are named <task>-<safety>)."
+            "--name gives every run the same experiment name, so the safety modes (and "
+            "variants) of a seed would share a run folder; leave --name out (runs are named "
+            "<task>-<safety>, or <variant>-<safety> with --variants)."
         )
+    for variant, changes in (variants or {}).items():
+        fixed = sorted(set(changes) & set(VARIANT_FIXED))
+        if fixed:
+            raise ValueError(
+                f"variant {variant!r} sets {', '.join(fixed)}, which the sweep itself sets "
+                "(--safety, --seeds, the variant's name, --output-dir); remove it."
+            )
     output_dir = os.path.abspath(output_dir)  # the same folder for every worker
     plan = []
-    for mode in safety:
-        for seed in seeds:
-            given = {**options, "safety": mode, "seed": seed, "output_dir": output_dir}
-            config = TrainConfig.from_dict(given, source="options").resolve()
-            plan.append(PlannedRun(config, _action(config, resume=resume)))
+    for variant, changes in (variants or {None: {}}).items():
+        source = "options" if variant is None else f"variant {variant!r}"
+        for mode in safety:
+            name = None if variant is None else f"{variant}-{mode}"
+            for seed in seeds:
+                given = {**options, **changes, "safety": mode, "seed": seed}
+                given.update(output_dir=output_dir, **({} if name is None else {"name": name}))
+                config = TrainConfig.from_dict(given, source=source).resolve()
+                plan.append(PlannedRun(config, _action(config, resume=resume)))
     return plan
 
 
@@ -394,6 +429,7 @@ def open_runs(paths: Sequence[str | os.PathLike]) -> tuple[list[RunDir], Path]:
 __all__ = [
     "NO_RAY",
     "SUMMARY_COLUMNS",
+    "VARIANT_FIXED",
     "PlannedRun",
     "connect",
     "open_runs",
