@@ -24,6 +24,7 @@ RESUMABLE = (
     "logger",
     "video",
     "progress",
+    "eval_episodes",
     "threads",
     "checkpoint_interval",
     "compile_policy",
