@@ -8,26 +8,32 @@ defaults':
 
 * ``cartpole``: P = 256 paths drawn once per update, T = 50, 256 random features per path
   and output, N = 450 transitions (the data of the last update of an 8-episode run), 4
-  outputs, the goal-feedback RBF policy with 100 centres, rejection, float32;
+  outputs, the goal-feedback RBF policy with 100 centres, rejection, float32; the default
+  recipe's sparse GP of M = 100 inducing points;
 * ``panda``: P = 20 paths of a pool of 100, T = 50, 256 features, N = 1300 transitions (a
   25-episode run's last update), 14 outputs with the linear prior mean, the RBF policy with
-  the joint-limit clamp, rejection, float32.
+  the joint-limit clamp, rejection, float32; the default recipe's exact GP (``--num-inducing
+  200`` for the sparse one).
 
+Each task's components are built twice: with the default recipe's GP, and with the exact GP
+on the same N transitions (the GP of commit 8fe72b8, whose data term has N support points).
 The GP is fitted for 5 L-BFGS iterations per output (a step's cost does not depend on the
 hyper-parameters' values). The cart-pole's on transitions of its true dynamics under random
 forces, with random policy weights and feedback gains; the Panda's on real PyBullet episodes
 of a default run's episode-13 policy with exploration noise (``panda_data``), and that policy
 (no imagined trajectory is rejected, so no redraws).
 
-``env (8fe72b8)`` is the step of commit 8fe72b8 (``PILCOLoss(rollout="env")``: TorchRL's
-``env.rollout`` of the model env, :class:`~torchrl_safetraj.models.pathwise.GPSamplePaths`
-evaluated per step, gathering each row's path tensors at every step, and the policy evaluated
-as it was then, every parameter-only product at every step: ``_policy_baseline.StepwiseRBF``);
-``fused`` is today's default (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`, bound
-paths, the policy's ``bind``); ``fused, stepwise policy`` is the fused rollout with the
-8fe72b8 policy (the share of the policy's ``bind``); ``fused compiled`` adds
-``compile_policy=True``. All run on the same paths and start states in this process. Times are the best of 5 means over a few steps
-after a warm-up (``pathwise._timed``).
+``env (8fe72b8)`` is the step of commit 8fe72b8, the baseline (the exact GP;
+``PILCOLoss(rollout="env")``: TorchRL's ``env.rollout`` of the model env,
+:class:`~torchrl_safetraj.models.pathwise.GPSamplePaths` evaluated per step, gathering each
+row's path tensors at every step, and the policy evaluated as it was then, every
+parameter-only product at every step: ``_policy_baseline.StepwiseRBF``); ``fused, exact GP``
+is today's rollout on that GP (:class:`~torchrl_safetraj.envs.fused_rollout.FusedRollout`,
+bound paths, the policy's ``bind``); ``fused`` is today's default step (the fused rollout on
+the recipe's sparse GP); ``fused, stepwise policy`` is that with the 8fe72b8 policy (the share
+of the policy's ``bind``); ``fused compiled`` adds ``compile_policy=True``. All run in this
+process. Times are the best of 5 means over a few steps after a warm-up
+(``pathwise._timed``).
 
 Operation counts are of one step, counted by a dispatch mode: matrix products as ``2 m n k``,
 every pointwise op and reduction as one operation per element (transcendentals included),
@@ -35,8 +41,9 @@ memory ops (gathers, copies, views) as none. The machine's matrix-product rate i
 1024 x 1024 x 1024 float32 ``torch.mm`` at the same threads; ``of peak`` is the step's
 operations per second over that rate.
 
-Run: ``python benchmarks/policy_step.py`` (about 2 minutes on 2 cores; ``--task`` picks one;
-``--num-inducing M`` fits the sparse GP, whose paths' data term has M support points, not N).
+Run: ``python benchmarks/policy_step.py`` (about 3 minutes on 2 cores; ``--task`` picks one;
+``--num-inducing M`` sets the GP of the variants not marked "exact GP": M inducing points, 0
+the exact GP).
 """
 
 from __future__ import annotations
@@ -60,11 +67,12 @@ from torchrl_safetraj.trainers.experiment import build
 
 NUM_DATA = {"cartpole": 450, "panda": 1300}
 PANDA_FIXTURE = Path(__file__).parents[1] / "tests/models/data/panda_seed1_episode13.pt"
-VARIANTS = {  # name -> (the 8fe72b8 policy, PILCOLoss options)
-    "env (8fe72b8)": (True, {"rollout": "env"}),
-    "fused": (False, {"rollout": "fused"}),
-    "fused, stepwise policy": (True, {"rollout": "fused"}),
-    "fused compiled": (False, {"rollout": "fused", "compile_policy": True}),
+VARIANTS = {  # name -> (the GP: "exact" or the recipe's, the 8fe72b8 policy, PILCOLoss options)
+    "env (8fe72b8)": ("exact", True, {"rollout": "env"}),
+    "fused, exact GP": ("exact", False, {"rollout": "fused"}),
+    "fused": ("default", False, {"rollout": "fused"}),
+    "fused, stepwise policy": ("default", True, {"rollout": "fused"}),
+    "fused compiled": ("default", False, {"rollout": "fused", "compile_policy": True}),
 }
 BASELINE = "env (8fe72b8)"
 
@@ -175,8 +183,9 @@ def main() -> None:
         type=int,
         default=None,
         metavar="M",
-        help="fit a sparse GP on M inducing points (the paths' data term then has M, not N, "
-        "support points); default: the exact GP",
+        help="the GP of the variants not marked 'exact GP': a sparse GP on M inducing points "
+        "(the paths' data term then has M, not N, support points), 0 the exact GP; default: "
+        "the task's default recipe's",
     )
     args = parser.parse_args()
     torch.set_flush_denormal(True)
@@ -187,26 +196,33 @@ def main() -> None:
     )
     tasks = ["cartpole", "panda"] if args.task == "both" else [args.task]
     for task_name in tasks:
-        tic = time.perf_counter()
-        config, exp, start = setup(task_name, args.num_inducing)
-        params = list(exp.policy.parameters())
-        base = exp.loss._base_env
-        print(
-            f"\n{task_name}: P={base.num_paths} (pool {base.pool_size}) T={config.horizon} "
-            f"F={config.num_features} N={NUM_DATA[task_name]} M={config.num_inducing} "
-            f"D={exp.task.obs_dim} "
-            f"U={exp.task.action_dim} {config.dtype}, {config.safety} (set-up "
-            f"{time.perf_counter() - tic:.0f} s)"
-        )
-        stepwise = TensorDictModule(StepwiseRBF(exp.policy), exp.actor.in_keys, exp.actor.out_keys)
-        x = exp.task.initial_distribution(dtype=base.dtype).sample((64,))
+        setups = {}
+        for gp in ("exact", "default"):
+            tic = time.perf_counter()
+            setups[gp] = config, exp, start = setup(
+                task_name, 0 if gp == "exact" else args.num_inducing
+            )
+            base = exp.loss._base_env
+            print(
+                f"\n{task_name}, {gp} GP: P={base.num_paths} (pool {base.pool_size}) "
+                f"T={config.horizon} F={config.num_features} N={NUM_DATA[task_name]} "
+                f"M={config.num_inducing or 'none'} D={exp.task.obs_dim} U={exp.task.action_dim} "
+                f"{config.dtype}, {config.safety} (set-up {time.perf_counter() - tic:.0f} s)"
+            )
+        config, exp, start = setups["default"]
+        x = exp.task.initial_distribution(dtype=exp.loss._base_env.dtype).sample((64,))
         with torch.no_grad():
-            gap = (stepwise.module(x) - exp.policy(x)).abs().max().item()
+            gap = (StepwiseRBF(exp.policy)(x) - exp.policy(x)).abs().max().item()
         print(f"  the 8fe72b8 policy against today's: largest action difference {gap:.1e}")
         times = {}
-        for name, (old_policy, kwargs) in VARIANTS.items():
+        for name, (gp, old_policy, kwargs) in VARIANTS.items():
+            config, exp, start = setups[gp]
+            params = list(exp.policy.parameters())
+            actor = exp.actor
+            if old_policy:
+                actor = TensorDictModule(StepwiseRBF(exp.policy), actor.in_keys, actor.out_keys)
             loss = PILCOLoss(
-                stepwise if old_policy else exp.actor,
+                actor,
                 exp.model_env,
                 horizon=config.horizon,
                 mode=config.safety,

@@ -624,6 +624,16 @@ def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, rest
     assert experiment.make_world_model(flipped, get_task(task))[0].restart is not restart
 
 
+@pytest.mark.parametrize(("task", "recipe_m"), [("cartpole", 100), ("panda", None)])
+def test_the_gp_of_a_run_is_sparse_as_the_recipe_says_and_exact_at_zero(task, recipe_m):
+    model, _ = experiment.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
+    assert model.num_inducing == recipe_m
+    exact = TrainConfig(task=task, num_inducing=0).resolve()
+    assert experiment.make_world_model(exact, get_task(task))[0].num_inducing is None
+    paper = TrainConfig(task=task, recipe="paper").resolve()
+    assert experiment.make_world_model(paper, get_task(task))[0].num_inducing is None
+
+
 @pytest.mark.parametrize(("eps", "deployed"), [(1e-6, "backup"), (0.999, "learned")])
 def test_a_gated_run_runs_what_the_gate_deployed_and_records_it(tmp_path, eps, deployed):
     """A bound can never reach 1e-6 (at N = 1000 it is at least 0.003): every policy episode

@@ -42,6 +42,16 @@ def test_create_writes_config_and_identity(tmp_path, config):
     assert run.lock_path.read_text() == f"{os.getpid()}\n"  # created locked by its writer
 
 
+def test_a_config_written_before_num_inducing_was_a_recipe_option_reads_as_the_exact_gp(
+    tmp_path, config
+):
+    run = RunDir.create(tmp_path / "old", config)
+    text = run.config_path.read_text()
+    assert "num_inducing: 100\n" in text
+    run.config_path.write_text(text.replace("num_inducing: 100\n", "num_inducing: null\n"))
+    assert run.read_config().num_inducing == 0  # null was the exact GP, not "the recipe's"
+
+
 def test_metrics_round_trip_keeps_nan_ints_and_text(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     run.append_metrics(_row(-1, phase="random", **{"return": -0.25}))

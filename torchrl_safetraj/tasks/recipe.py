@@ -99,6 +99,7 @@ BASE = Recipe(
         "skip_patience": 3,
         "min_kept_fraction": 0.0,
         "dtype": "float32",
+        "num_inducing": 0,
         "gp_max_iter": 100,
         "gp_mean": "zero",
         "gp_min_lengthscale": 0.1,

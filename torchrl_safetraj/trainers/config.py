@@ -70,7 +70,7 @@ class TrainConfig:
     min_kept_fraction: float | None = None  #: undo a policy step keeping less than this share.
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     compile_policy: bool = False  #: torch.compile the policy in imagined rollouts (speed only).
-    num_inducing: int | None = None  #: GP only: M inducing points (None: exact GP).
+    num_inducing: int | None = None  #: GP only: M inducing points of a sparse GP; 0: exact GP.
     gp_max_iter: int | None = None  #: GP only: L-BFGS iterations per (re)fit and output.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
     gp_min_lengthscale: float | None = None  #: GP only: length-scale floor; 0: none.
@@ -201,12 +201,11 @@ class TrainConfig:
             ("max_resample_attempts", 0),
             ("skip_patience", 1),
             ("gp_max_iter", 1),
+            ("num_inducing", 0),
             ("num_centers", 1),
             ("policy_steps", 0),
         ):
             _integer(name, getattr(self, name), minimum)
-        if self.num_inducing is not None:
-            _integer("num_inducing", self.num_inducing, 1)
         if self.goal_feedback and task.goal_state is None:
             raise ValueError(
                 f"goal_feedback needs a task with a goal_state to hold; {self.task!r} has none."

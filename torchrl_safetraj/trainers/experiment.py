@@ -212,7 +212,7 @@ def make_world_model(
     gp = GPDynamics(
         task.obs_dim,
         task.action_dim,
-        num_inducing=config.num_inducing,
+        num_inducing=config.num_inducing or None,  # 0: the exact GP
         min_lengthscale=config.gp_min_lengthscale,
         mean=config.gp_mean,
         restart=config.gp_restart,

@@ -205,6 +205,8 @@ class RunDir:
                 data = yaml.safe_load(f)
         except (OSError, yaml.YAMLError) as err:
             raise ValueError(f"cannot read {self.config_path}: {err}") from None
+        if isinstance(data, dict) and data.get("num_inducing", 0) is None:
+            data["num_inducing"] = 0  # written before it was a recipe option: null was exact
         return TrainConfig.from_dict(data, source=str(self.config_path)).resolve()
 
     def write_config(self, config: TrainConfig) -> None:
