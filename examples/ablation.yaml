@@ -20,3 +20,4 @@ paper-policy:
   fan-in-scaling: false
 paper-optimiser: {lr: 0.01, lr-decay: 0.01, policy-steps: 500}
 no-lengthscale-floor: {gp-min-lengthscale: 0}
+exact-gp: {num-inducing: 0}
