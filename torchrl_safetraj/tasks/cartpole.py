@@ -296,7 +296,7 @@ RECIPES: dict[str, Recipe] = {
         num_inducing=100,
         notes={
             "num_inducing": "the paths' data term over 100 inducing points instead of all N "
-            "transitions (Eq. 7) makes a policy step 1.6x faster at N = 450, and the runs "
+            "transitions (Eq. 7) makes a policy step 1.3x faster at N = 450, and the runs "
             "swing up as with the exact GP (docs/notes/2026-12-24-sparse-defaults.md)",
             "num_paths": "256 paths and start states drawn once per update give the search "
             "common random numbers (docs/notes/2026-12-20-more-paths-fixed-samples.md)",
