@@ -41,6 +41,7 @@ TINY = [
     "--horizon", "15",
     "--num-centers", "5",
     "--gp-max-iter", "20",
+    "--num-inducing", "10",
     "--no-progress",
     "--threads", "1",
 ]  # fmt: skip

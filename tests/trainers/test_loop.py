@@ -39,6 +39,7 @@ from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 from torchrl_safetraj.transforms import GradientDecay
 
 TINY = dict(episodes=2, policy_steps=3, num_paths=4, horizon=15, num_centers=5, gp_max_iter=20)
+TINY.update(num_inducing=10)  # the default recipe's sparse GP, at the tiny runs' scale
 EVAL_EPISODES = 4  # real rollouts per policy evaluation (20 in a real run)
 
 
