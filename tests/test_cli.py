@@ -31,7 +31,7 @@ from torchrl_safetraj.cli import (
     option_group,
     prepare_train,
 )
-from torchrl_safetraj.safety import clopper_pearson_upper
+from torchrl_safetraj.safety import clopper_pearson_upper, quantile_upper
 from torchrl_safetraj.trainers.config import TrainConfig, field_docs
 from torchrl_safetraj.trainers.run_dir import RunDir, RunError
 
@@ -153,10 +153,28 @@ def test_certify_prints_the_bound_and_saves_the_report(tiny_run):
     assert set(report["margin_quantiles"]) == {"0.01", "0.05", "0.5"}
 
 
+def test_certify_on_shared_paths_bounds_the_functions_rates(tiny_run):
+    result = safetraj("certify", str(tiny_run.path), "--rollouts", "600", "--starts-per-path", "10")
+    assert result.returncode == 0, result.stderr
+    assert "60 functions x 10 starts" in result.stdout
+    report = json.loads((tiny_run.path / "certificate.json").read_text())
+    counts = report["function_violations"]
+    assert (
+        report["starts_per_path"] == 10
+        and len(counts) == 60
+        and sum(counts) == report["violations"]
+    )
+    assert report["bound"] == quantile_upper([k / 10 for k in counts], 0.95)
+
+
 @pytest.mark.parametrize(
     ("args", "match"),
     [
         (("--rollouts", "0"), "--rollouts must be an integer >= 1, got 0"),
+        (
+            ("--rollouts", "100", "--starts-per-path", "3"),
+            "rollouts=100 must be a multiple of starts_per_path=3 with at least 59 functions",
+        ),
         (("--confidence", "1.5"), r"--confidence must lie in \(0, 1\), got 1.5"),
     ],
 )

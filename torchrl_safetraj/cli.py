@@ -317,6 +317,15 @@ def _add_certify(commands) -> None:
         help="1 - delta, the confidence of the bound, in (0, 1) (default: 0.95)",
     )
     certify.add_argument(
+        "--starts-per-path",
+        type=int,
+        default=1,
+        help="S: roll each function out from S starts and bound the rate at which the "
+        "functions violate (the real system's rate, as far as the posterior is calibrated) "
+        "instead of the model's probability; rollouts / S functions, at least 59 at "
+        "confidence 0.95 (default: 1)",
+    )
+    certify.add_argument(
         "--seed", type=int, default=0, help="seed of the paths and start states (default: 0)"
     )
 
@@ -642,17 +651,20 @@ def _certify(args: argparse.Namespace) -> Callable[[], int]:
     task, actor = load_policy(config, run)
     model, world_model = load_model(config, run)
 
+    certify = SafetyCertificate(
+        model,
+        task,
+        rollouts=args.rollouts,
+        confidence=args.confidence,
+        horizon=config.horizon,
+        starts_per_path=args.starts_per_path,
+        dtype=world_model.dtype,  # the run's paths, drawn afresh
+        sample_kwargs=world_model.sample_kwargs,
+    )
+
     def execute() -> int:
         torch.manual_seed(args.seed)
-        certificate = SafetyCertificate(
-            model,
-            task,
-            rollouts=args.rollouts,
-            confidence=args.confidence,
-            horizon=config.horizon,
-            dtype=world_model.dtype,  # the run's paths, drawn afresh
-            sample_kwargs=world_model.sample_kwargs,
-        )(actor)
+        certificate = certify(actor)
         print(f"{run.path}: {certificate.summary()}")
         steps = ", ".join(
             f"{t}: {n}" for t, n in enumerate(certificate.first_violation_steps, 1) if n

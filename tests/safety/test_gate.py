@@ -91,6 +91,30 @@ def test_a_threshold_of_one_certifies_every_policy_and_holds_none_back(box_task,
     assert decision.deployed == "learned" and _action(gate).item() == 1.0
 
 
+@pytest.mark.parametrize(
+    ("push", "deployed", "bound"), [(0.0, "learned", 0.0), (1.0, "backup", 1.0)]
+)
+def test_a_gate_on_the_functions_rates_certifies_on_shared_paths(
+    box_task, make_linear_gp, push, deployed, bound
+):
+    """With ``starts_per_path = 10`` the 750 rollouts are 75 functions of 10 starts each,
+    drawn 25 per chunk of 250 rows (the mock's draws are of 25 paths)."""
+    actor = TensorDictModule(_Push(push), ["observation"], ["action"])
+    model = make_linear_gp([torch.zeros(25, 2, dtype=F64)])
+    gate = DeploymentGate(
+        actor,
+        model,
+        box_task,
+        max_violation_prob=0.05,
+        rollouts=750,
+        horizon=20,
+        starts_per_path=10,
+    )
+    decision = gate.decide()
+    assert decision.deployed == deployed and decision.bound == bound
+    assert decision.certificate.function_violations == [int(10 * bound)] * 75
+
+
 def test_a_shielded_fallback_runs_the_held_back_policy_behind_the_shield(box_task, make_linear_gp):
     """A push of 1 from x = 0.3 at rest crosses x = 0.5 within the shield's 10 steps: the
     held-back policy runs shielded (the backup action where it intervenes); a certified one

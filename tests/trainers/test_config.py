@@ -170,6 +170,11 @@ def test_names_and_paths():
         ({"gate_fallback": "shielded"}, r"gate_fallback 'shielded' is what the deployment gate"),
         ({"shield_threshold": 1.5}, r"shield_threshold must be a probability in \[0, 1\]"),
         ({"shield_horizon": 0}, r"shield_horizon must be an integer >= 1, got 0"),
+        ({"certify_starts": 10}, r"certify_starts 10 sets the deployment gate's certificate; set"),
+        (
+            {"certify_starts": 3, "max_violation_prob": 0.05},
+            r"certify_starts must split the gate's 1000 rollouts .* one of 1, 2, 4, 5, 8, 10, got 3",
+        ),
     ],
 )
 def test_validation_names_field_and_value(overrides, message):

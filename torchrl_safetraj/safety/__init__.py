@@ -9,6 +9,7 @@ from torchrl_safetraj.safety.certificate import (
     Certificate,
     SafetyCertificate,
     clopper_pearson_upper,
+    quantile_upper,
 )
 from torchrl_safetraj.safety.gate import DeploymentGate, GateDecision
 from torchrl_safetraj.safety.shield import SafetyShield
@@ -21,4 +22,5 @@ __all__ = [
     "SafetyCertificate",
     "SafetyShield",
     "clopper_pearson_upper",
+    "quantile_upper",
 ]

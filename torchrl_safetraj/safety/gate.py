@@ -41,7 +41,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_safetraj.safety.certificate import Certificate, SafetyCertificate
+from torchrl_safetraj.safety.certificate import (
+    CONFIDENCE,
+    ROLLOUTS,
+    Certificate,
+    SafetyCertificate,
+)
 from torchrl_safetraj.tasks.base import Task
 
 
@@ -74,6 +79,9 @@ class DeploymentGate(nn.Module):
         rollouts: ``N``, imagined rollouts per certificate.
         confidence: ``1 - delta`` of the bound.
         horizon: ``T`` (default: the task's).
+        starts_per_path: ``S`` of the certificate: ``1`` bounds the model's violation
+            probability, ``S > 1`` the functions' violation rates
+            (:class:`~torchrl_safetraj.safety.SafetyCertificate`).
         dtype: the pipeline dtype (default: the model's).
         sample_kwargs: extra arguments of ``model.sample_paths``.
         fallback: optional :class:`~torchrl_safetraj.safety.SafetyShield` around ``actor``:
@@ -122,9 +130,10 @@ class DeploymentGate(nn.Module):
         task: Task,
         *,
         max_violation_prob: float,
-        rollouts: int = 1000,
-        confidence: float = 0.95,
+        rollouts: int = ROLLOUTS,
+        confidence: float = CONFIDENCE,
         horizon: int | None = None,
+        starts_per_path: int = 1,
         dtype: torch.dtype | None = None,
         sample_kwargs: dict | None = None,
         fallback: TensorDictModuleBase | None = None,
@@ -150,6 +159,7 @@ class DeploymentGate(nn.Module):
             rollouts=rollouts,
             confidence=confidence,
             horizon=horizon,
+            starts_per_path=starts_per_path,
             dtype=dtype,
             sample_kwargs=sample_kwargs,
         )

@@ -16,6 +16,7 @@ from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.modules.rbf import CENTER_SPREADS
+from torchrl_safetraj.safety.certificate import CONFIDENCE, ROLLOUTS, quantile_rank
 from torchrl_safetraj.safety.shield import HORIZON, NUM_PATHS, THRESHOLD
 from torchrl_safetraj.tasks import BASE, Task, get_task
 from torchrl_safetraj.trainers.evaluate import EVAL_EPISODES
@@ -96,6 +97,7 @@ class TrainConfig:
     # -- safety at deployment ------------------------------------------------------------
     max_violation_prob: float | None = None  #: gate: run a policy if its bound <= it; 1: certify.
     gate_fallback: str = "certified"  #: held back: run the last "certified" one, or it "shielded".
+    certify_starts: int = 1  #: gate: starts per model function, S; >1 bounds the functions' rates.
     shield: bool = False  #: run the policy episodes behind a SafetyShield (docs/safety.md).
     shield_horizon: int = HORIZON  #: the shield's look-ahead in steps (H).
     shield_paths: int = NUM_PATHS  #: the shield's model paths per look-ahead (M).
@@ -185,6 +187,20 @@ class TrainConfig:
                 f"gate_fallback {self.gate_fallback!r} is what the deployment gate runs for a "
                 "policy it holds back; set max_violation_prob (--max-violation-prob EPS) too."
             )
+        _integer("certify_starts", self.certify_starts, 1)
+        if self.certify_starts > 1:
+            if self.max_violation_prob is None:
+                raise ValueError(
+                    f"certify_starts {self.certify_starts} sets the deployment gate's "
+                    "certificate; set max_violation_prob (--max-violation-prob EPS) too."
+                )
+            if not _starts_bound(self.certify_starts):
+                valid = [s for s in range(1, 60) if _starts_bound(s)]
+                raise ValueError(
+                    f"certify_starts must split the gate's {ROLLOUTS} rollouts into enough "
+                    f"functions to bound their {CONFIDENCE:g} quantile: one of "
+                    f"{', '.join(map(str, valid))}, got {self.certify_starts}."
+                )
         _integer("shield_horizon", self.shield_horizon, 1)
         _integer("shield_paths", self.shield_paths, 1)
         if not _is_number(self.shield_threshold) or not 0 <= self.shield_threshold <= 1:
@@ -359,6 +375,12 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _starts_bound(starts: int) -> bool:
+    """Whether the gate's certificate can split its rollouts into functions of ``starts``."""
+    functions, left = divmod(ROLLOUTS, starts)
+    return starts == 1 or (not left and quantile_rank(functions, CONFIDENCE) is not None)
 
 
 def _integer(name: str, value: Any, minimum: int) -> None:

@@ -134,6 +134,7 @@ def build(config: TrainConfig) -> Experiment:
             task,
             max_violation_prob=config.max_violation_prob,
             horizon=config.horizon,
+            starts_per_path=config.certify_starts,
             dtype=world_model.dtype,
             sample_kwargs=world_model.sample_kwargs,
             fallback=fallback,
