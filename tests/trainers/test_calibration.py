@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -39,9 +40,12 @@ def test_coverage_counts_the_policies_whose_rate_is_at_most_their_bound(tmp_path
         ("cartpole-none", 1, 0),
     ]
     assert [p.covered for p in points] == [True, False, True, True]  # equal counts as covered
+    # 30 of 100 at a bound of 0.1 is a tail of 2e-7; 13 of 100 would be 0.2, not significant
+    assert [p.significant_miss for p in points] == [False, True, False, False]
+    assert not dataclasses.replace(points[1], rate=0.13).significant_miss
     assert coverage(points) == 0.75 and points[0].rollouts == 100
     table = calibration.calibration_summary(points)
-    assert "cartpole-rejection | 3 | 0.667 | 0.201 | 0.167 | 0/1: 0.30 > 0.100" in table
+    assert "cartpole-rejection | 3 | 0.667 | 1 | 0.201 | 0.167 | 0/1: 0.30 > 0.100" in table
     assert "cartpole-none | 1 | 1.000 |" in table and "all | 4 | 0.750 |" in table
 
 

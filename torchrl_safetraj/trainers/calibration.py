@@ -8,7 +8,9 @@ policy's evaluation rollouts on the real system that violated the constraint
 fraction of policies whose real rate is at or below their bound, which a calibrated bound
 keeps at or above its confidence. The real rate is itself an estimate (about +-0.05 from 100
 rollouts near a rate of 0.1), so a point just above the diagonal is not yet a miss of the
-probability.
+probability: a *significant* miss is a real count that a system violating at the bound's rate
+would reach with probability below :data:`SIGNIFICANCE` (the binomial tail at the bound), so
+a calibrated bound has few of them whatever the number of rollouts.
 """
 
 from __future__ import annotations
@@ -24,8 +26,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from scipy.stats import binom  # noqa: E402
 
 from torchrl_safetraj.trainers.run_dir import RunDir  # noqa: E402
+
+#: the binomial tail probability below which a real count above the bound is a significant miss
+SIGNIFICANCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,13 @@ class CalibrationPoint:
     def covered(self) -> bool:
         """Whether the real rate is at or below the bound."""
         return self.rate <= self.bound
+
+    @property
+    def significant_miss(self) -> bool:
+        """Whether a system violating at the bound's rate would reach the real count (or
+        more) with probability below :data:`SIGNIFICANCE`."""
+        count = round(self.rate * self.rollouts)
+        return bool(binom.sf(count - 1, self.rollouts, self.bound) < SIGNIFICANCE)
 
 
 def calibration_points(runs: Sequence[RunDir]) -> list[CalibrationPoint]:
@@ -85,23 +98,29 @@ def coverage(points: Sequence[CalibrationPoint]) -> float:
         ...           for i, (b, r) in enumerate(pairs)]
         >>> [p.covered for p in points], round(coverage(points), 3)
         ([True, False, True], 0.667)
+        >>> [p.significant_miss for p in points]  # 30 of 100 at a rate of 0.1: p = 2e-7
+        [False, True, False]
     """
     return sum(point.covered for point in points) / len(points)
 
 
 def calibration_summary(points: Sequence[CalibrationPoint]) -> str:
-    """A table: per experiment the policies, the coverage, the mean bound and real rate, and
-    the misses (``seed/episode: rate > bound``)."""
+    """A table: per experiment the policies, the coverage, the significant misses, the mean
+    bound and real rate, and the misses (``seed/episode: rate > bound``)."""
     groups: dict[str, list[CalibrationPoint]] = defaultdict(list)
     for point in points:
         groups[point.experiment].append(point)
-    lines = ["experiment | policies | coverage | mean bound | mean real rate | misses"]
+    lines = [
+        "experiment | policies | coverage | significant misses | mean bound | mean real rate | "
+        "misses"
+    ]
     for name, members in [*sorted(groups.items()), ("all", list(points))]:
         misses = [p for p in members if not p.covered]
         shown = ", ".join(f"{p.seed}/{p.episode}: {p.rate:.2f} > {p.bound:.3f}" for p in misses[:6])
         more = f" (+{len(misses) - 6})" if len(misses) > 6 else ""
         lines.append(
             f"{name} | {len(members)} | {coverage(members):.3f} | "
+            f"{sum(p.significant_miss for p in members)} | "
             f"{sum(p.bound for p in members) / len(members):.3f} | "
             f"{sum(p.rate for p in members) / len(members):.3f} | {shown or '-'}{more}"
         )
