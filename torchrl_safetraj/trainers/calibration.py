@@ -146,7 +146,7 @@ def plot_calibration(points: Sequence[CalibrationPoint], path: str | os.PathLike
         )
     rollouts = sorted({p.rollouts for p in points})
     ax.set(
-        xlabel="certified bound on the violation probability",
+        xlabel="certified bound (the model's probability, or the functions' rate)",
         ylabel=f"real violation rate ({'/'.join(map(str, rollouts))} rollouts)",
         xlim=(-0.02, 1.02),
         ylim=(-0.02, 1.02),
