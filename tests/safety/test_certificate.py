@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_safetraj.safety import SafetyCertificate, clopper_pearson_upper, quantile_upper
-from torchrl_safetraj.safety.certificate import quantile_rank
+from torchrl_safetraj.safety.certificate import quantile_draws, quantile_rank
 
 F64 = torch.float64
 
@@ -49,6 +49,13 @@ def test_the_quantile_rank_is_the_least_that_reaches_the_confidence(draws, confi
     rank = quantile_rank(draws, confidence)
     assert binom.cdf(rank - 1, draws, confidence) >= confidence
     assert rank == 1 or binom.cdf(rank - 2, draws, confidence) < confidence
+
+
+@pytest.mark.parametrize("confidence", [0.8, 0.9, 0.95, 0.99])
+def test_the_fewest_draws_are_those_from_which_a_rank_exists(confidence):
+    draws = quantile_draws(confidence)
+    assert quantile_rank(draws, confidence) == draws  # the largest of them
+    assert quantile_rank(draws - 1, confidence) is None
 
 
 def test_the_quantile_bound_covers_the_quantile_at_its_confidence():

@@ -112,7 +112,8 @@ def quantile_rank(draws: int, confidence: float) -> int | None:
     ``None`` if ``draws`` are too few.
 
     ``m`` is the least with ``P(Binomial(draws, confidence) <= m - 1) >= confidence``: the
-    ``m``-th smallest value lies below the quantile only if fewer than ``m`` values do.
+    ``m``-th smallest value lies below the quantile only if at least ``m`` values do. A rank
+    exists from :func:`quantile_draws` draws on.
 
     Examples:
         >>> quantile_rank(100, 0.95), quantile_rank(59, 0.95), quantile_rank(58, 0.95)
@@ -121,6 +122,17 @@ def quantile_rank(draws: int, confidence: float) -> int | None:
     check_count("quantile_rank", "draws", draws)
     reached = binom.cdf(np.arange(draws), draws, confidence) >= confidence  # rank - 1 = index
     return int(reached.argmax()) + 1 if reached.any() else None
+
+
+def quantile_draws(confidence: float) -> int:
+    """The fewest iid draws whose largest bounds their ``confidence`` quantile at confidence
+    ``confidence``: ``ceil(log(1 - confidence) / log(confidence))``.
+
+    Examples:
+        >>> quantile_draws(0.95), quantile_draws(0.9)
+        (59, 22)
+    """
+    return math.ceil(math.log(1.0 - confidence) / math.log(confidence))
 
 
 def quantile_upper(values: Sequence[float], confidence: float) -> float:
@@ -143,10 +155,9 @@ def quantile_upper(values: Sequence[float], confidence: float) -> float:
         raise ValueError(f"quantile_upper: confidence must lie in (0, 1), got {confidence!r}.")
     rank = quantile_rank(len(values), confidence) if len(values) else None
     if rank is None:
-        needed = math.ceil(math.log(1.0 - confidence) / math.log(confidence))
         raise ValueError(
             f"quantile_upper: {len(values)} values cannot bound the {confidence:g} quantile at "
-            f"confidence {confidence:g}; it takes at least {needed}."
+            f"confidence {confidence:g}; it takes at least {quantile_draws(confidence)}."
         )
     return float(sorted(values)[rank - 1])
 
@@ -329,7 +340,7 @@ class SafetyCertificate:
         if starts_per_path > 1:
             functions, left = divmod(rollouts, starts_per_path)
             if left or quantile_rank(functions, confidence) is None:
-                needed = math.ceil(math.log(1.0 - confidence) / math.log(confidence))
+                needed = quantile_draws(confidence)
                 raise ValueError(
                     f"SafetyCertificate: rollouts={rollouts} must be a multiple of "
                     f"starts_per_path={starts_per_path} with at least {needed} functions "
@@ -407,6 +418,7 @@ __all__ = [
     "Certificate",
     "SafetyCertificate",
     "clopper_pearson_upper",
+    "quantile_draws",
     "quantile_rank",
     "quantile_upper",
 ]
