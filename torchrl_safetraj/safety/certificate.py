@@ -135,6 +135,18 @@ def quantile_draws(confidence: float) -> int:
     return math.ceil(math.log(1.0 - confidence) / math.log(confidence))
 
 
+def splits_into_functions(rollouts: int, starts_per_path: int, confidence: float) -> bool:
+    """Whether ``rollouts`` split into whole functions of ``starts_per_path`` starts, enough of
+    them to bound their ``confidence`` quantile (always, for one start per function).
+
+    Examples:
+        >>> [s for s in range(1, 20) if splits_into_functions(1000, s, 0.95)]
+        [1, 2, 4, 5, 8, 10]
+    """
+    functions, left = divmod(rollouts, starts_per_path)
+    return starts_per_path == 1 or (not left and functions >= quantile_draws(confidence))
+
+
 def quantile_upper(values: Sequence[float], confidence: float) -> float:
     """A distribution-free upper bound, at confidence ``confidence``, on the ``confidence``
     quantile of the distribution that ``values`` are iid draws of (an order statistic).
@@ -338,8 +350,7 @@ class SafetyCertificate:
                 f"SafetyCertificate: confidence must lie in (0, 1), got {confidence!r}."
             )
         if starts_per_path > 1:
-            functions, left = divmod(rollouts, starts_per_path)
-            if left or quantile_rank(functions, confidence) is None:
+            if not splits_into_functions(rollouts, starts_per_path, confidence):
                 needed = quantile_draws(confidence)
                 raise ValueError(
                     f"SafetyCertificate: rollouts={rollouts} must be a multiple of "
@@ -421,4 +432,5 @@ __all__ = [
     "quantile_draws",
     "quantile_rank",
     "quantile_upper",
+    "splits_into_functions",
 ]

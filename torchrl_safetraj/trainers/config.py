@@ -16,7 +16,7 @@ from typing import Any
 
 from torchrl_safetraj._validation import reject_unknown
 from torchrl_safetraj.modules.rbf import CENTER_SPREADS
-from torchrl_safetraj.safety.certificate import CONFIDENCE, ROLLOUTS, quantile_rank
+from torchrl_safetraj.safety.certificate import CONFIDENCE, ROLLOUTS, splits_into_functions
 from torchrl_safetraj.safety.shield import HORIZON, NUM_PATHS, THRESHOLD
 from torchrl_safetraj.tasks import BASE, Task, get_task
 from torchrl_safetraj.trainers.evaluate import EVAL_EPISODES
@@ -194,8 +194,8 @@ class TrainConfig:
                     f"certify_starts {self.certify_starts} sets the deployment gate's "
                     "certificate; set max_violation_prob (--max-violation-prob EPS) too."
                 )
-            if not _starts_bound(self.certify_starts):
-                valid = [s for s in range(1, 60) if _starts_bound(s)]
+            if not splits_into_functions(ROLLOUTS, self.certify_starts, CONFIDENCE):
+                valid = [s for s in range(1, 60) if splits_into_functions(ROLLOUTS, s, CONFIDENCE)]
                 raise ValueError(
                     f"certify_starts must split the gate's {ROLLOUTS} rollouts into enough "
                     f"functions to bound their {CONFIDENCE:g} quantile: one of "
@@ -375,12 +375,6 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _starts_bound(starts: int) -> bool:
-    """Whether the gate's certificate can split its rollouts into functions of ``starts``."""
-    functions, left = divmod(ROLLOUTS, starts)
-    return starts == 1 or (not left and quantile_rank(functions, CONFIDENCE) is not None)
 
 
 def _integer(name: str, value: Any, minimum: int) -> None:
