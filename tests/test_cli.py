@@ -178,9 +178,9 @@ def test_certify_on_shared_paths_bounds_the_functions_rates(tiny_run):
         (("--confidence", "1.5"), r"--confidence must lie in \(0, 1\), got 1.5"),
     ],
 )
-def test_certify_refuses_bad_settings(tiny_run, args, match):
-    result = safetraj("certify", str(tiny_run.path), *args)
-    assert result.returncode == 2 and re.search(match, result.stderr)
+def test_certify_refuses_bad_settings(capsys, tiny_run, args, match):
+    line = assert_one_line_error(capsys, ["certify", str(tiny_run.path), *args], "")
+    assert re.search(match, line), line
 
 
 def test_plot_several_runs(tiny_run, tmp_path):
