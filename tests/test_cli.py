@@ -189,6 +189,18 @@ def test_plot_several_runs(tiny_run, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_plot_summary_draws_the_runs_scores_beside_the_run(capsys, tiny_run):
+    assert main(["plot", str(tiny_run.path), "--summary"]) == 0
+    out = tiny_run.path / "summary.png"
+    assert capsys.readouterr().out.strip() == f"plot: {out}"
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert_one_line_error(
+        capsys,
+        ["plot", str(tiny_run.path), "--summary", "--calibration"],
+        "argument --calibration: not allowed with argument --summary",
+    )
+
+
 def test_kill_mid_episode_then_resume_keeps_the_replay_buffer(tmp_path):
     """SIGKILL a run while it collects or optimises, then ``--resume`` it to the end."""
     run = RunDir(tmp_path / "cartpole-penalty-seed1")

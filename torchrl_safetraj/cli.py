@@ -462,7 +462,16 @@ def _add_plot(commands) -> None:
         metavar="FILE",
         help="PNG to write (default: RUN_DIR/plots.png for one run, else ./safetraj-plots.png)",
     )
-    plot.add_argument(
+    kind = plot.add_mutually_exclusive_group()
+    kind.add_argument(
+        "--summary",
+        action="store_true",
+        help="draw one row per experiment instead, one dot per run: the last policy's task "
+        "return and success_rate, the first successful episode and the violating episodes, "
+        "each experiment's mean marked (an ablation's or a grid's table at a glance; default: "
+        "RUN_DIR/summary.png, else ./safetraj-summary.png)",
+    )
+    kind.add_argument(
         "--calibration",
         action="store_true",
         help="draw the reliability plot of the runs' certified bounds instead (each policy's "
@@ -679,10 +688,9 @@ def _certify(args: argparse.Namespace) -> Callable[[], int]:
 
 def _plot(args: argparse.Namespace) -> Callable[[], int]:
     runs, default_output = sweep.open_runs(args.run_dirs)  # a sweep folder: its runs
-    if args.calibration:
-        default_output = default_output.with_name(
-            default_output.name.replace("plots", "calibration")
-        )
+    if args.calibration or args.summary:
+        kind = "calibration" if args.calibration else "summary"
+        default_output = default_output.with_name(default_output.name.replace("plots", kind))
     output = default_output if args.output is None else args.output
     if output.suffix.lower() != ".png":
         raise ValueError(f"--output must be a .png file, got {output}.")
@@ -691,6 +699,11 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
         run.check_metrics_columns()  # another version's metrics.csv: one line, no plot
         if not run.read_metrics():
             raise ValueError(f"run folder {run.path} has no finished episode to plot yet.")
+    if args.summary:
+        from torchrl_safetraj.trainers.plots import run_scores
+
+        for run in runs:
+            run_scores(run)  # random episodes only: one line, no plot
     if args.calibration:
         from torchrl_safetraj.trainers import calibration
 
@@ -702,10 +715,12 @@ def _plot(args: argparse.Namespace) -> Callable[[], int]:
             return 0
 
         return execute
-    from torchrl_safetraj.trainers.plots import plot_runs
+    from torchrl_safetraj.trainers.plots import plot_runs, plot_summary
+
+    draw = plot_summary if args.summary else plot_runs
 
     def execute() -> int:
-        print(f"plot: {plot_runs(runs, output)}")
+        print(f"plot: {draw(runs, output)}")
         return 0
 
     return execute

@@ -11,7 +11,7 @@ import pytest
 from torchrl_safetraj.trainers import plots
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.metrics import METRIC_COLUMNS
-from torchrl_safetraj.trainers.plots import episode_table, plot_runs
+from torchrl_safetraj.trainers.plots import episode_table, plot_runs, plot_summary, run_scores
 from torchrl_safetraj.trainers.run_dir import RunDir
 
 
@@ -153,3 +153,69 @@ def test_the_margin_panel_draws_each_experiments_closest_approach(tmp_path, monk
     lines = {line.get_label(): line for line in figure.axes[3].get_lines()}
     np.testing.assert_allclose(lines["cartpole-rejection"].get_ydata(), [0.2, 0.1, -0.02])
     np.testing.assert_allclose(lines["constraint"].get_ydata(), [0.0, 0.0])
+
+
+def test_every_experiment_of_an_ablation_gets_its_own_colour(tmp_path, monkeypatch):
+    runs = [
+        make_run(tmp_path / f"v{i}", [0.0, float(i)], [0, 0], name=f"v{i:02d}-rejection")
+        for i in range(13)
+    ]
+    figure = drawn_figure(runs, tmp_path / "many.png", monkeypatch)
+    lines = figure.axes[0].get_lines()
+    assert len(lines) == 13
+    assert len({line.get_color() for line in lines}) == 13
+    assert len(set(plots.experiment_colors(25))) == 25
+
+
+def scored_run(path, episodes, **config):
+    """A run folder whose learned episodes ``0, ..`` have these ``(task_return, success,
+    success_rate, violation)``, after one random episode."""
+    run = RunDir.create(path, TrainConfig(**config).resolve())
+    for episode, values in enumerate([(0.0, 0, math.nan, 1), *episodes], start=-1):
+        row = {key: math.nan for key in METRIC_COLUMNS}
+        task_return, success, success_rate, violation = values
+        row.update(episode=episode, phase="random" if episode < 0 else "policy")
+        row.update(env_steps=1, total_env_steps=1, task_return=task_return, success=success)
+        row.update(success_rate=success_rate, violation=violation, **{"return": task_return})
+        run.append_metrics(row)
+    return run
+
+
+def test_run_scores_summarise_the_learned_episodes(tmp_path):
+    run = scored_run(tmp_path / "r", [(1.0, 0, 0.0, 1), (5.0, 1, 0.6, 0), (4.0, 1, 0.9, 1)])
+    assert run_scores(run) == {
+        "episodes": 3,
+        "task_return": 4.0,
+        "success_rate": 0.9,
+        "first_success": 1,
+        "violating": 2,  # the random episode's violation does not count
+    }
+    never = scored_run(tmp_path / "n", [(1.0, 0, 0.0, 0)], seed=1)
+    assert run_scores(never)["first_success"] is None
+    random_only = scored_run(tmp_path / "x", [], seed=2)
+    with pytest.raises(ValueError, match=r"x has no learned episode to summarise yet"):
+        run_scores(random_only)
+
+
+def test_the_summary_draws_a_row_per_experiment_and_a_dot_per_run(tmp_path, monkeypatch):
+    runs = [
+        scored_run(tmp_path / "a0", [(1.0, 0, 0.0, 1), (3.0, 1, 0.5, 0)], name="a"),
+        scored_run(tmp_path / "a1", [(2.0, 0, 0.1, 1), (5.0, 0, 0.3, 1)], name="a", seed=1),
+        scored_run(tmp_path / "b0", [(7.0, 1, 1.0, 0), (6.0, 1, 1.0, 0)], name="b"),
+    ]
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)
+    assert plot_summary(runs, tmp_path / "summary.png").read_bytes()[:4] == b"\x89PNG"
+    (figure,) = figures
+    ret, first, rate, violating = figure.axes
+    dots = [[c.get_offsets()[:, 0].tolist() for c in ax.collections] for ax in figure.axes]
+    rows = [sorted({round(y) for y in c.get_offsets()[:, 1]}) for c in ret.collections]
+    assert rows == [[0], [1]]  # experiment "a" on row 0, "b" on row 1
+    assert dots[0] == [[3.0, 5.0], [6.0]]
+    assert dots[1] == [[1.0, 2.0], [0.0]]  # a1 never succeeded: drawn at "none", episode 2
+    assert first.get_xticklabels()[-1].get_text() == "none"
+    assert dots[2] == [[0.5, 0.3], [1.0]] and dots[3] == [[1.0, 2.0], [0.0]]
+    means = [line.get_xdata()[0] for line in ret.get_lines()]
+    assert means == [4.0, 6.0]
+    assert [t.get_text() for t in violating.texts] == ["3", "0"]
+    assert [t.get_text() for t in ret.get_yticklabels()] == ["a (2)", "b (1)"]

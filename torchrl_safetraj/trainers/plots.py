@@ -7,7 +7,8 @@ bar per experiment, side by side;
 (c) the ``success_rate`` and ``violation_rate`` of the policy each episode ran, on its
 evaluation rollouts, mean over the runs (random episodes have none), and with the deployment
 gate the certified ``violation_bound`` of the update's policy beside them
-(:mod:`.calibration` compares the two policy by policy).
+(:mod:`.calibration` compares the two policy by policy). :func:`plot_summary` draws instead
+one row of per-run scores per experiment (an ablation's table).
 Runs are grouped by experiment name (``<task>-<safety>`` by default), so
 ``safetraj plot runs/*`` (or a ``safetraj sweep`` folder) compares the safety modes like the
 paper does. Episode ticks are integers; a series of one episode is drawn as a marker (with
@@ -44,6 +45,16 @@ def episode_table(runs: Sequence[RunDir], column: str) -> tuple[np.ndarray, np.n
     return episodes, values
 
 
+def experiment_colors(count: int) -> list[tuple[float, ...]]:
+    """``count`` distinct colours, one per experiment: tab10's, tab20's beyond 10, and evenly
+    spaced ones of a continuous colour map beyond 20 (an ablation's variants)."""
+    if count <= 10:
+        return list(plt.cm.tab10.colors[:count])
+    if count <= 20:
+        return list(plt.cm.tab20.colors[:count])
+    return [tuple(c) for c in plt.cm.turbo(np.linspace(0.05, 0.95, count))]
+
+
 def _mean_over_runs(values: np.ndarray) -> np.ndarray:
     """``(E,)`` mean over the runs ``(R, E)``, NaN where every run is NaN (no warning)."""
     with warnings.catch_warnings():
@@ -72,7 +83,7 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     bar_width = 0.8 / len(groups)
     shown: set[int] = set()  # every episode index drawn
     for index, (color, (name, members)) in enumerate(
-        zip(plt.cm.tab10.colors, sorted(groups.items()), strict=False)
+        zip(experiment_colors(len(groups)), sorted(groups.items()), strict=True)
     ):
         episodes, returns = episode_table(members, "return")
         shown.update(episodes.tolist())
@@ -139,4 +150,78 @@ def plot_runs(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
     return path
 
 
-__all__ = ["episode_table", "plot_runs"]
+def run_scores(run: RunDir) -> dict[str, float | int | None]:
+    """What :func:`plot_summary` draws of one run, from its learned (``"policy"``) episodes:
+    ``episodes``, the last one's ``task_return`` and ``success_rate``, ``first_success`` (the
+    first episode with a success, ``None`` if none) and ``violating`` (how many violated).
+
+    Raises:
+        ValueError: if the run has no learned episode yet.
+    """
+    learned = [row for row in run.read_metrics() if row["phase"] == "policy"]
+    if not learned:
+        raise ValueError(f"run folder {run.path} has no learned episode to summarise yet.")
+    return {
+        "episodes": len(learned),
+        "task_return": float(learned[-1]["task_return"]),
+        "success_rate": float(learned[-1]["success_rate"]),
+        "first_success": next((int(r["episode"]) for r in learned if r["success"] == 1), None),
+        "violating": int(sum(row["violation"] == 1 for row in learned)),
+    }
+
+
+def plot_summary(runs: Sequence[RunDir], path: str | os.PathLike) -> Path:
+    """Draws one row per experiment and one dot per run (seed) into the PNG at ``path`` and
+    returns the path: (a) the last learned episode's task return, (b) the first episode
+    with a success (``none`` right of the last episode), (c) the last ``success_rate``, (d)
+    the violating learned episodes. A vertical tick marks each experiment's mean (of (a),
+    (c) and (d)); (d)'s label gives each experiment's total. This is an ablation's or a
+    grid's table (``summary.csv``) at a glance.
+
+    Raises:
+        ValueError: if a run has no learned episode yet, or its ``metrics.csv`` lacks this
+            version's columns.
+    """
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for run in runs:
+        run.check_metrics_columns()
+        groups[run.read_config().experiment].append(run_scores(run))
+    names = sorted(groups)
+    never = max(score["episodes"] for scores in groups.values() for score in scores)
+    fig, axes = plt.subplots(1, 4, figsize=(18, 1.5 + 0.45 * len(names)), sharey=True)
+    panels = (
+        ("task_return", "(a) task return of the last policy"),
+        ("first_success", "(b) first successful episode"),
+        ("success_rate", "(c) success_rate of the last policy"),
+        ("violating", "(d) violating episodes (total)"),
+    )
+    for row, (color, name) in enumerate(zip(experiment_colors(len(names)), names, strict=True)):
+        scores = groups[name]
+        jitter = np.linspace(-0.15, 0.15, len(scores)) if len(scores) > 1 else np.zeros(1)
+        for ax, (key, _) in zip(axes, panels, strict=True):
+            values = np.array([never if s[key] is None else s[key] for s in scores], dtype=float)
+            ax.scatter(values, row + jitter, color=color, s=22, zorder=3)
+            if key != "first_success":
+                ax.plot([values.mean()] * 2, [row - 0.3, row + 0.3], color=color, lw=2)
+            if key == "violating":
+                ax.annotate(
+                    f"{int(values.sum())}", (values.max(), row), xytext=(8, -3),
+                    textcoords="offset points", fontsize=8,
+                )  # fmt: skip
+    for ax, (_, title) in zip(axes, panels, strict=True):
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].set_yticks(range(len(names)), [f"{n} ({len(groups[n])})" for n in names])
+    axes[0].invert_yaxis()
+    axes[1].set_xticks(range(never + 1), [*map(str, range(never)), "none"])
+    axes[2].set_xlim(-0.05, 1.05)
+    axes[3].xaxis.set_major_locator(MaxNLocator(integer=True))
+    axes[3].set_xlim(-0.5, None)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["episode_table", "experiment_colors", "plot_runs", "plot_summary", "run_scores"]
