@@ -339,7 +339,7 @@ def _add_sweep(commands) -> None:
         description="Runs one `safetraj train` run per safety mode and seed (and per variant "
         "of --variants) as Ray tasks (one CPU each), writing the run folders "
         "OUTPUT_DIR/<task>-<safety>-seed<S> (<variant>-<safety>-seed<S>), "
-        "OUTPUT_DIR/summary.csv and OUTPUT_DIR/plots.png.",
+        "OUTPUT_DIR/summary.csv, OUTPUT_DIR/plots.png and OUTPUT_DIR/summary.png.",
         conflict_handler="resolve",  # --safety, --seed, --output-dir: several; new defaults
     )
     groups = _add_config_options(sweep)  # the sweep's own options replace some, in their groups
@@ -364,7 +364,7 @@ def _add_sweep(commands) -> None:
         "--output-dir",
         required=True,
         metavar="DIR",
-        help="the sweep folder: run folders, summary.csv and plots.png",
+        help="the sweep folder: run folders, summary.csv, plots.png and summary.png",
     )
     groups["output"].add_argument(
         "--threads",

@@ -119,13 +119,18 @@ def test_one_line_per_run_and_the_summary(tiny_sweep):
         (line,) = [line for line in lines if line.startswith(head)]
         assert f"{row['violating_episodes']}/1 episodes violating" in line
         assert line.endswith(f"wall {metrics[-1]['wall_time_s']:.0f}s")
-    assert lines[-2:] == [f"summary: {out / 'summary.csv'}", f"plot: {out / 'plots.png'}"]
+    assert lines[-3:] == [
+        f"summary: {out / 'summary.csv'}",
+        f"plot: {out / 'plots.png'}",
+        f"plot: {out / 'summary.png'}",
+    ]
     assert "sweep: 100%" in result.stderr  # the bar over runs
 
 
 def test_sweep_figure_and_plot_of_the_sweep_folder(tiny_sweep, tmp_path, monkeypatch):
     out, _ = tiny_sweep
     assert (out / "plots.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     figures = []
     monkeypatch.setattr(plots.plt, "close", figures.append)  # keep the figure to inspect it
     assert main(["plot", str(out), "--output", str(tmp_path / "sweep.png")]) == 0

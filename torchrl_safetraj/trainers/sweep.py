@@ -16,6 +16,8 @@ have this package installed.
 ``summary.csv``                   one row per run (:data:`SUMMARY_COLUMNS`), rewritten as
                                   each run ends
 ``plots.png``                     the paper's panels over all runs (:func:`.plots.plot_runs`)
+``summary.png``                   one row of per-run scores per experiment
+                                  (:func:`.plots.plot_summary`)
 ================================  ===========================================================
 
 A run that fails (an exception, a killed worker) is reported and the others go on; ``--resume``
@@ -330,7 +332,7 @@ def _error_line(err: Exception) -> str:
 
 def run_sweep(plan: Sequence[PlannedRun], output_dir: Path) -> int:
     """Runs the planned runs as Ray tasks on the connected Ray; prints a line per run and a
-    bar over runs; writes ``summary.csv`` and ``plots.png``.
+    bar over runs; writes ``summary.csv``, ``plots.png`` and ``summary.png``.
 
     Returns:
         0 if every run finished, 1 if one failed, 130 if interrupted.
@@ -388,9 +390,12 @@ def run_sweep(plan: Sequence[PlannedRun], output_dir: Path) -> int:
     print(f"summary: {summary_path}")
     runs = [item.run for item in plan if item.run.read_metrics()]
     if runs:
-        from torchrl_safetraj.trainers.plots import plot_runs
+        from torchrl_safetraj.trainers.plots import plot_runs, plot_summary
 
         print(f"plot: {plot_runs(runs, output_dir / 'plots.png')}")
+        learned = [run for run in runs if any(r["phase"] == "policy" for r in run.read_metrics())]
+        if learned:
+            print(f"plot: {plot_summary(learned, output_dir / 'summary.png')}")
     failed = [row for row in rows.values() if row["status"] == "failed"]
     if failed:
         print(
