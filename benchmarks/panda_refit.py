@@ -36,7 +36,6 @@ import time
 from pathlib import Path
 
 import torch
-import yaml
 from torch import Tensor
 from torchrl.checkpoint import Checkpoint
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -47,7 +46,6 @@ from torchrl_safetraj.models.base import column_statistics
 from torchrl_safetraj.models.gp import _linear
 from torchrl_safetraj.modules import RBFPolicy
 from torchrl_safetraj.tasks.base import Task
-from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.experiment import make_actor, make_world_model
 from torchrl_safetraj.trainers.run_dir import RunDir
 
@@ -56,7 +54,7 @@ DATA_KEYS = ("observation", "action", ("next", "observation"))
 
 def load_run(run_path: Path) -> tuple[Task, GPDynamics, RBFPolicy, object]:
     """The task, fitted GP, policy and transitions of a run folder's newest checkpoint."""
-    config = TrainConfig(**yaml.safe_load((run_path / "config.yaml").read_text())).resolve()
+    config = RunDir.open(run_path).read_config()
     task = config.make_task()
     gp, _ = make_world_model(config, task)
     policy, actor = make_actor(config, task)

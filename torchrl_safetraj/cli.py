@@ -33,6 +33,7 @@ from torchrl_safetraj.trainers import setup, sweep  # noqa: E402
 from torchrl_safetraj.trainers.config import (  # noqa: E402
     DTYPES,
     GATE_FALLBACKS,
+    GP_INDUCING,
     GP_MEANS,
     LOGGERS,
     RECIPE_FIELDS,
@@ -53,6 +54,7 @@ _CHOICES = {
     "dtype": DTYPES,
     "world_model": WORLD_MODELS,
     "gp_mean": GP_MEANS,
+    "gp_inducing": GP_INDUCING,
     "center_spread": CENTER_SPREADS,
     "gate_fallback": GATE_FALLBACKS,
 }

@@ -54,6 +54,13 @@ def sparse_gp():
 
 
 @pytest.fixture(scope="session")
+def greedy_gp():
+    """A greedy sparse GP with padding: more slots than its outputs need."""
+    torch.manual_seed(0)
+    return GPDynamics(2, 1, num_inducing=120, inducing="greedy").fit(toy_transitions(150, seed=1))
+
+
+@pytest.fixture(scope="session")
 def test_inputs(toy_data):
     """Three training inputs (near the data) and three far from it, ``(6, 2)`` and ``(6, 1)``."""
     near_obs, near_act = toy_data["observation"][:3], toy_data["action"][:3]

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 import torchrl_safetraj.models._fit_strategy as fit_strategy
 from torchrl_safetraj.models import GPDynamics
 from torchrl_safetraj.models._fit_strategy import default_hyperparameters, raw_hyperparameters
-from torchrl_safetraj.models._fitting import exact_objective, sparse_objective
+from torchrl_safetraj.models._fitting import exact_losses, exact_objective, sparse_objective
 from torchrl_safetraj.models.base import column_statistics
 
 from .conftest import toy_transitions
@@ -124,6 +124,47 @@ def test_a_fit_from_scratch_uses_a_subset_then_all_data_and_a_warm_refit_only_al
     gp.restart = False
     gp.fit(data)
     assert sizes == per_output((120, 4))
+
+
+def test_with_refine_iter_0_every_start_fits_on_the_subset_alone(monkeypatch):
+    data = toy_transitions(120, seed=5)
+    sizes = _stage_sizes(monkeypatch)
+    torch.manual_seed(0)
+    gp = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=0).fit(data[:100])
+    assert sizes == [(50, 30)] * 2
+    sizes.clear()
+    gp.fit(data)
+    assert sizes == [(50, 30)] * 4  # the warm start, then the default start, per output
+    gp_small = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=0)
+    sizes.clear()
+    gp_small.fit(data[:40])  # no more transitions than the subset: all of them
+    assert sizes == [(40, 30)] * 2
+
+
+def test_refine_iter_must_not_be_negative():
+    with pytest.raises(ValueError, match="refine_iter >= 0 .* got 300, -1 and"):
+        GPDynamics(2, 1, refine_iter=-1)
+
+
+def test_exact_losses_are_the_objectives_terms_per_output():
+    data = toy_transitions(80, seed=2)
+    gp = GPDynamics(2, 1).fit(data)
+    inputs, targets = gp._training_pairs(data)
+    x = (inputs - gp.input_mean) / gp.input_std
+    y = ((targets - gp.target_mean) / gp.target_std).T.contiguous()
+    raw = raw_hyperparameters(gp.covar_module, gp.likelihood)
+    floors = dict(lengthscale_floor=0.1, noise_floor=1e-4)
+    losses = exact_losses(x, y, raw, **floors)
+    for d in range(2):
+        loss, _ = exact_objective(x, y[d : d + 1], **floors)(raw[d : d + 1])
+        assert torch.allclose(losses[d], loss, rtol=1e-12), (losses, loss)
+    broken = raw.clone()
+    broken[1, -1] = -1e3  # no noise: the duplicated inputs below make K singular
+    duplicated = torch.cat([x, x])
+    losses = exact_losses(
+        duplicated, torch.cat([y, y], -1), broken, lengthscale_floor=0.1, noise_floor=0.0
+    )
+    assert torch.isfinite(losses[0]) and losses[1] == float("inf")
 
 
 @pytest.mark.parametrize("num_inducing", [None, 10])

@@ -30,9 +30,11 @@ def _z_scores(samples, mean, var):
     return (samples.mean(0) - mean).abs() / se_mean, (sample_var - var).abs() / se_var
 
 
-@pytest.mark.parametrize("model", ["exact_gp", "sparse_gp"])
+@pytest.mark.parametrize("model", ["exact_gp", "sparse_gp", "greedy_gp"])
 def test_monte_carlo_moments_match_posterior(model, test_inputs, request):
     gp = request.getfixturevalue(model)
+    if model == "greedy_gp":  # its padding is part of what this checks
+        assert ((gp.inducing_points[..., 0] >= 1e8).sum(-1) > 0).all()
     obs, act = test_inputs
     torch.manual_seed(1)
     samples = _samples_at(gp.sample_paths(NUM_PATHS), obs, act)

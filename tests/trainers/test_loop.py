@@ -625,10 +625,19 @@ def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, rest
     assert experiment.make_world_model(flipped, get_task(task))[0].restart is not restart
 
 
-@pytest.mark.parametrize(("task", "recipe_m"), [("cartpole", 100), ("panda", None)])
-def test_the_gp_of_a_run_is_sparse_as_the_recipe_says_and_exact_at_zero(task, recipe_m):
+@pytest.mark.parametrize(
+    ("task", "recipe_m", "inducing", "refine_iter"),
+    [("cartpole", 100, "learned", 10), ("panda", 400, "greedy", 0)],
+)
+def test_the_gp_of_a_run_is_sparse_as_the_recipe_says_and_exact_at_zero(
+    task, recipe_m, inducing, refine_iter
+):
     model, _ = experiment.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
-    assert model.num_inducing == recipe_m
+    assert (model.num_inducing, model.inducing, model.refine_iter) == (
+        recipe_m,
+        inducing,
+        refine_iter,
+    )
     exact = TrainConfig(task=task, num_inducing=0).resolve()
     assert experiment.make_world_model(exact, get_task(task))[0].num_inducing is None
     paper = TrainConfig(task=task, recipe="paper").resolve()

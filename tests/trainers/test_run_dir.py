@@ -52,6 +52,18 @@ def test_a_config_written_before_num_inducing_was_a_recipe_option_reads_as_the_e
     assert run.read_config().num_inducing == 0  # null was the exact GP, not "the recipe's"
 
 
+def test_a_config_written_before_an_option_existed_reads_with_what_ran_then(tmp_path):
+    config = TrainConfig(task="panda", output_dir=str(tmp_path)).resolve()
+    run = RunDir.create(tmp_path / "old", config)
+    text = run.config_path.read_text()
+    for line in ("gp_inducing: greedy\n", "gp_refine_iter: 0\n"):
+        assert line in text
+        text = text.replace(line, "")
+    run.config_path.write_text(text)
+    old = run.read_config()
+    assert (old.gp_inducing, old.gp_refine_iter) == ("learned", 10)
+
+
 def test_metrics_round_trip_keeps_nan_ints_and_text(tmp_path, config):
     run = RunDir.create(tmp_path / "run", config)
     run.append_metrics(_row(-1, phase="random", **{"return": -0.25}))

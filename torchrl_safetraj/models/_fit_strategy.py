@@ -8,6 +8,8 @@ from one or two starting points, one run per output at every stage:
   them when there are no more than ``subset_size``);
 * warm start: a refit starts from the previous fit's hyper-parameters (and inducing inputs),
   mapped to the new data's standardisation, and runs the stage on all the data alone;
+* subset only (``refine_iter = 0``): either start runs ``max_iter`` iterations on the subset
+  alone, so a fit costs no likelihood evaluation on all the data but the comparison below;
 * restart: a refit also starts from the default hyper-parameters (with ``restart``; otherwise
   only if the warm start diverges);
 * per output: the outputs are independent, so each keeps the hyper-parameters of whichever
@@ -25,7 +27,12 @@ import gpytorch
 import torch
 from torch import Tensor
 
-from torchrl_safetraj.models._fitting import exact_objective, minimise, sparse_objective
+from torchrl_safetraj.models._fitting import (
+    exact_losses,
+    exact_objective,
+    minimise,
+    sparse_objective,
+)
 
 
 class Standardisation(NamedTuple):
@@ -173,6 +180,8 @@ class StagedFit:
     def output_losses(self, x: Tensor, y: Tensor, raw: Tensor, inducing: Tensor | None) -> Tensor:
         """The loss of every output on standardised ``x (N, E)``, ``y (D, N)``, ``(D,)``
         (``+inf`` where it fails)."""
+        if inducing is None:
+            return exact_losses(x, y, raw, **self._floors())
         losses = []
         for d in range(y.shape[0]):
             params = [raw[d : d + 1]] if inducing is None else [raw[d : d + 1], inducing[d : d + 1]]
@@ -201,7 +210,8 @@ class StagedFit:
         yield raw_hyperparameters(covar, likelihood), inducing, False
 
     def _optimise(self, x, y, raw, inducing, warm):
-        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data.
+        """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data
+        (with ``refine_iter = 0``: the subset stage alone, from either start).
 
         Every stage runs one L-BFGS per output (see :meth:`_minimise_output`).
         """
@@ -211,6 +221,8 @@ class StagedFit:
             subset = max(subset, 2 * self.num_inducing)
         if num_data <= subset:
             stages = [(num_data, self.max_iter)]
+        elif not self.refine_iter:  # the subset alone, from either start
+            stages = [(subset, self.max_iter)]
         elif warm:
             stages = [(num_data, self.refine_iter)]
         else:
@@ -252,11 +264,13 @@ class StagedFit:
 
     def _objective(self, x, y, *, sparse: bool):
         """The exact or the sparse fitting objective on ``(x, y)``, with the floors."""
-        floors = {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
         if not sparse:
-            return exact_objective(x, y, **floors)
+            return exact_objective(x, y, **self._floors())
         jitter = gpytorch.settings.cholesky_jitter.value(x.dtype)
-        return sparse_objective(x, y, jitter=jitter, **floors)
+        return sparse_objective(x, y, jitter=jitter, **self._floors())
+
+    def _floors(self) -> dict[str, float]:
+        return {"lengthscale_floor": self.min_lengthscale, "noise_floor": self.noise_floor}
 
     def _best_per_output(self, x, y, candidates):
         """``(raw, inducing)`` taking each output's hyper-parameters (and inducing inputs)

@@ -67,12 +67,8 @@ def exact_objective(
     y_col = y.unsqueeze(-1)
 
     def objective(raw: Tensor) -> tuple[Tensor, Tensor]:
-        lengthscale, outputscale, noise = _values(raw, lengthscale_floor, noise_floor)
-        a = x / lengthscale.unsqueeze(1)  # (D, N, E)
-        corr = correlation(a, a, min_exponent=_MIN_EXPONENT)  # R
-        gram = corr * outputscale[:, None, None]
-        gram.diagonal(dim1=-2, dim2=-1).add_(noise.unsqueeze(-1))
-        chol, info = torch.linalg.cholesky_ex(gram)
+        lengthscale, outputscale, _ = values = _values(raw, lengthscale_floor, noise_floor)
+        a, corr, chol, info = _factor(x, *values)
         if bool(info.any()):
             return torch.tensor(float("inf"), dtype=x.dtype), torch.zeros_like(raw)
         alpha = torch.cholesky_solve(y_col, chol)  # (D, N, 1)
@@ -93,6 +89,39 @@ def exact_objective(
         return loss, grad.mul_(torch.sigmoid(raw)).div_(2.0 * num_data)
 
     return objective
+
+
+def exact_losses(
+    x: Tensor, y: Tensor, raw: Tensor, *, lengthscale_floor: float, noise_floor: float
+) -> Tensor:
+    """Each output's term of :func:`exact_objective` at ``raw``, without its gradient.
+
+    Args:
+        x: standardised inputs, ``(N, E)``.
+        y: standardised targets, ``(D, N)``.
+        raw: raw hyper-parameters, ``(D, E + 2)``.
+        lengthscale_floor: lower bound of the length-scales.
+        noise_floor: lower bound of the noise variances.
+
+    Returns:
+        ``(D,)``, ``+inf`` for an output whose kernel matrix is not positive definite.
+    """
+    _, _, chol, info = _factor(x, *_values(raw, lengthscale_floor, noise_floor))
+    half_quad = 0.5 * torch.linalg.solve_triangular(chol, y.unsqueeze(-1), upper=False).pow(2)
+    log_det = chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    losses = (half_quad.sum((-1, -2)) + log_det) / x.shape[0]
+    return losses.masked_fill(info != 0, float("inf"))
+
+
+def _factor(x: Tensor, lengthscale: Tensor, outputscale: Tensor, noise: Tensor):
+    """``(a, R, chol, info)`` of the exact GP at these values: the scaled inputs ``(D, N, E)``,
+    the correlations ``R``, the Cholesky factor of ``s R + noise I`` and its error codes."""
+    a = x / lengthscale.unsqueeze(1)
+    corr = correlation(a, a, min_exponent=_MIN_EXPONENT)
+    gram = corr * outputscale[:, None, None]
+    gram.diagonal(dim1=-2, dim2=-1).add_(noise.unsqueeze(-1))
+    chol, info = torch.linalg.cholesky_ex(gram)
+    return a, corr, chol, info
 
 
 def sparse_objective(

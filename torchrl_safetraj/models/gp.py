@@ -31,11 +31,13 @@ from torchrl_safetraj.models._fit_strategy import (
     Standardisation,
     default_hyperparameters,
 )
+from torchrl_safetraj.models._inducing import greedy_inducing
 from torchrl_safetraj.models.base import column_statistics, model_inputs, transition_pairs
 from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
 
 MEAN_FUNCTIONS = ("zero", "linear")
+INDUCING = ("learned", "greedy")
 
 
 class GPDynamics(nn.Module):
@@ -46,6 +48,12 @@ class GPDynamics(nn.Module):
         action_dim: action dimension ``U``.
         num_inducing: ``M`` inducing inputs for a sparse variational GP (Titsias); ``None``
             (default) uses the exact GP.
+        inducing: how the sparse GP's inducing inputs are found. ``"learned"`` (default):
+            fitted with the hyper-parameters by Titsias' collapsed bound. ``"greedy"``: the
+            hyper-parameters are fitted as for the exact GP, then each output picks ``M`` of
+            the training inputs by pivoted Cholesky (:mod:`._inducing`), at ``O(N M^2)``
+            without a gradient; with ``refine_iter=0`` a refit then costs nothing of order
+            ``N^3``, and the paths' data term is over ``M`` points whatever ``N``.
         noise_floor: lower bound on each output's noise variance in standardised units (the
             paper's ``1e-4`` nugget).
         min_lengthscale: lower bound on the length-scales in standardised input units. Without
@@ -74,7 +82,10 @@ class GPDynamics(nn.Module):
         refine_iter: L-BFGS iterations (per output) on all ``N > fit_subset_size``
             transitions: after the subset stage of a fit from scratch, or alone in a
             warm-started refit (which thus costs about ``refine_iter`` evaluations of the full
-            likelihood).
+            likelihood). ``0``: no stage on all the data; a refit's warm start runs
+            ``max_iter`` iterations on the subset too, and all the data only pick each
+            output's better start. A fit then costs ``O(fit_subset_size^3)`` per iteration
+            whatever ``N``.
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
         fit_tolerance: an output's L-BFGS stops when its loss per datum changes by less than
             this.
@@ -107,6 +118,7 @@ class GPDynamics(nn.Module):
         action_dim: int,
         *,
         num_inducing: int | None = None,
+        inducing: str = "learned",
         noise_floor: float = 1e-4,
         min_lengthscale: float = 0.1,
         center_targets: bool = False,
@@ -128,6 +140,11 @@ class GPDynamics(nn.Module):
             raise ValueError(
                 f"num_inducing must be a positive integer or None, got {num_inducing}."
             )
+        if inducing not in INDUCING:
+            raise ValueError(
+                f"inducing must be one of {INDUCING}, got {inducing!r}: 'learned' fits the "
+                "inducing inputs by Titsias' bound, 'greedy' picks them from the data."
+            )
         if mean not in MEAN_FUNCTIONS:
             raise ValueError(
                 f"mean must be one of {MEAN_FUNCTIONS}, got {mean!r}: 'zero' is the paper's prior "
@@ -140,9 +157,10 @@ class GPDynamics(nn.Module):
         self.mean = mean
         self.mean_ridge = mean_ridge
         self.num_inducing = num_inducing
-        if fit_subset_size < 2 or refine_iter < 1 or fit_tolerance < 0:
+        self.inducing = inducing
+        if fit_subset_size < 2 or refine_iter < 0 or fit_tolerance < 0:
             raise ValueError(
-                f"fit_subset_size must be >= 2, refine_iter >= 1 and fit_tolerance >= 0, got "
+                f"fit_subset_size must be >= 2, refine_iter >= 0 and fit_tolerance >= 0, got "
                 f"{fit_subset_size}, {refine_iter} and {fit_tolerance}."
             )
         self.max_iter = max_iter
@@ -227,7 +245,8 @@ class GPDynamics(nn.Module):
         few transitions can stay where an output is all noise (on the cart-pole it kept the
         cart's acceleration as noise, and its paths left out the pole's pull on the cart:
         docs/notes/2026-12-22-gp-restart.md). With ``mean="linear"`` the linear
-        mean is fitted first, in closed form, and the GPs on its residuals.
+        mean is fitted first, in closed form, and the GPs on its residuals. With
+        ``inducing="greedy"`` the inducing inputs are picked from the data last.
 
         Args:
             data: transitions with ``"observation"`` ``(*batch, D)``, ``"action"``
@@ -251,12 +270,14 @@ class GPDynamics(nn.Module):
         raw, inducing = self._staged_fit().fit(
             inputs, residuals, standardisation, previous=self._previous_fit()
         )
+        if self._picks_inducing:
+            inducing = self._pick_inducing(inputs, standardisation, raw)
         with torch.no_grad():
-            if inducing is not None:
-                self.inducing_points.copy_(inducing)
             self.covar_module.base_kernel.raw_lengthscale.copy_(raw[:, None, :-2])
             self.covar_module.raw_outputscale.copy_(raw[:, -2])
             self.likelihood.noise_covar.raw_noise.copy_(raw[:, -1:])
+            if inducing is not None:
+                self.inducing_points.copy_(inducing)
             self._set_data(inputs, targets, standardisation)
             self.mean_weight, self.mean_bias = (t.detach().clone() for t in linear)
         self._build_posterior()
@@ -414,18 +435,36 @@ class GPDynamics(nn.Module):
             restart=self.restart,
             noise_floor=self.noise_floor,
             min_lengthscale=self.min_lengthscale,
-            num_inducing=self.num_inducing,
+            num_inducing=None if self._picks_inducing else self.num_inducing,
         )
 
     def _previous_fit(self) -> PreviousFit | None:
         """The fitted state a refit warm-starts from; ``None`` before the first fit."""
         if self.num_data == 0:
             return None
-        inducing = None if self.num_inducing is None else self.inducing_points.detach()
+        inducing = None
+        if self.num_inducing is not None and not self._picks_inducing:
+            inducing = self.inducing_points.detach()
         standardisation = Standardisation(
             self.input_mean, self.input_std, self.target_mean, self.target_std
         )
         return PreviousFit(self.covar_module, self.likelihood, inducing, standardisation)
+
+    def _pick_inducing(self, inputs: Tensor, standardisation: Standardisation, raw: Tensor):
+        """The greedy inducing inputs ``(D, M, E)`` of the fitted raw hyper-parameters: picked
+        until a point would explain less than 1 % of the noise variance (``s r < 0.01 noise``
+        for its residual correlation ``r`` and the signal variance ``s``)."""
+        kernel, noise = self.covar_module, self.likelihood.noise_covar
+        lengthscale = kernel.base_kernel.raw_lengthscale_constraint.transform(raw[:, :-2])
+        outputscale = kernel.raw_outputscale_constraint.transform(raw[:, -2])
+        tolerance = 0.01 * noise.raw_noise_constraint.transform(raw[:, -1]) / outputscale
+        x = (inputs - standardisation.input_mean) / standardisation.input_std
+        return greedy_inducing(x, lengthscale, self.num_inducing, tolerance=tolerance)
+
+    @property
+    def _picks_inducing(self) -> bool:
+        """Whether the inducing inputs are picked from the data after the fit (``"greedy"``)."""
+        return self.num_inducing is not None and self.inducing == "greedy"
 
     def _set_data(self, inputs, targets, standardisation: Standardisation) -> None:
         names = ("train_inputs", "train_targets", *Standardisation._fields)
@@ -460,6 +499,7 @@ class GPDynamics(nn.Module):
 
     def extra_repr(self) -> str:
         kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"
+        kind += f" {self.inducing}" if self.num_inducing is not None else ""
         return (
             f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, {kind}, mean={self.mean}, "
             f"N={self.num_data}"

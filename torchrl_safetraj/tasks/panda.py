@@ -287,7 +287,16 @@ RECIPES: dict[str, Recipe] = {
         gp_min_lengthscale=0.5,
         explosion_factor=1000.0,
         num_centers=30,
+        num_inducing=400,
+        gp_inducing="greedy",
+        gp_refine_iter=0,
         notes={
+            "num_inducing": "the paths' data term over at most 400 of the transitions, picked "
+            "by pivoted Cholesky after hyper-parameters fitted on a subset of 300 alone, "
+            "predicts as the exact GP on a run's last episode and cuts the refits and the "
+            "policy step (docs/notes/2026-12-24-panda-fast-fit.md)",
+            "gp_inducing": "see num_inducing",
+            "gp_refine_iter": "see num_inducing",
             "policy_steps": "the reach is found in the first updates and then only refined: "
             "60 steps keep a run of 25 episodes under 30 minutes",
             "path_pool": "100 functions drawn once per update, 20 per step, halve a policy "

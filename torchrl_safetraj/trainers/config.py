@@ -27,6 +27,7 @@ LOGGERS = ("wandb", "tensorboard", "csv")
 DTYPES = ("float32", "float64")
 WORLD_MODELS = ("gp", "ensemble")
 GP_MEANS = ("zero", "linear")
+GP_INDUCING = ("learned", "greedy")
 GATE_FALLBACKS = ("certified", "shielded")
 
 #: Options a recipe sets (:data:`~torchrl_safetraj.tasks.recipe.BASE`): a run's ``None`` takes
@@ -72,7 +73,9 @@ class TrainConfig:
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     compile_policy: bool = False  #: torch.compile the policy in imagined rollouts (speed only).
     num_inducing: int | None = None  #: GP only: M inducing points of a sparse GP; 0: exact GP.
+    gp_inducing: str | None = None  #: GP only: sparse GP's inducing inputs "learned" or "greedy".
     gp_max_iter: int | None = None  #: GP only: L-BFGS iterations per (re)fit and output.
+    gp_refine_iter: int | None = None  #: GP only: then iterations on all data; 0: the subset only.
     gp_mean: str | None = None  #: GP only: prior mean of the deltas, "zero" or "linear" (ridge).
     gp_min_lengthscale: float | None = None  #: GP only: length-scale floor; 0: none.
     gp_restart: bool | None = None  #: GP only: refits start also from the default; best per output.
@@ -181,6 +184,7 @@ class TrainConfig:
         _choice("dtype", self.dtype, DTYPES)
         _choice("world_model", self.world_model, WORLD_MODELS)
         _choice("gp_mean", self.gp_mean, GP_MEANS)
+        _choice("gp_inducing", self.gp_inducing, GP_INDUCING)
         _choice("gate_fallback", self.gate_fallback, GATE_FALLBACKS)
         if self.gate_fallback != "certified" and self.max_violation_prob is None:
             raise ValueError(
@@ -217,6 +221,7 @@ class TrainConfig:
             ("max_resample_attempts", 0),
             ("skip_patience", 1),
             ("gp_max_iter", 1),
+            ("gp_refine_iter", 0),
             ("num_inducing", 0),
             ("num_centers", 1),
             ("policy_steps", 0),
@@ -385,6 +390,7 @@ def _integer(name: str, value: Any, minimum: int) -> None:
 __all__ = [
     "DTYPES",
     "GATE_FALLBACKS",
+    "GP_INDUCING",
     "GP_MEANS",
     "LOGGERS",
     "NONE_MEANS_OFF",

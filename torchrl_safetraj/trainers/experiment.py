@@ -214,10 +214,12 @@ def make_world_model(
         task.obs_dim,
         task.action_dim,
         num_inducing=config.num_inducing or None,  # 0: the exact GP
+        inducing=config.gp_inducing,
         min_lengthscale=config.gp_min_lengthscale,
         mean=config.gp_mean,
         restart=config.gp_restart,
         max_iter=config.gp_max_iter,
+        refine_iter=config.gp_refine_iter,
     )
     return gp, PathwiseWorldModel(
         gp, sample_kwargs={"num_features": config.num_features}, dtype=dtype

@@ -53,6 +53,11 @@ _INT_COLUMNS = {"episode", "env_steps", "interventions", "total_env_steps", "num
 _FILES = "files.json"  # inside a checkpoint: {relative path: [size, sha256]}
 
 
+#: the value of each option added since the first config.yaml was written, as runs ran before
+#: it existed: a folder written without the key reads (and resumes) with that value.
+_BEFORE_THE_OPTION = {"gp_inducing": "learned", "gp_refine_iter": 10}
+
+
 class RunError(RuntimeError):
     """A run stopped on a condition the user can act on (a full disk, a broken episode).
 
@@ -205,8 +210,11 @@ class RunDir:
                 data = yaml.safe_load(f)
         except (OSError, yaml.YAMLError) as err:
             raise ValueError(f"cannot read {self.config_path}: {err}") from None
-        if isinstance(data, dict) and data.get("num_inducing", 0) is None:
-            data["num_inducing"] = 0  # written before it was a recipe option: null was exact
+        if isinstance(data, dict):
+            if data.get("num_inducing", 0) is None:
+                data["num_inducing"] = 0  # written before it was a recipe option: null was exact
+            for name, value in _BEFORE_THE_OPTION.items():
+                data.setdefault(name, value)  # written before the option: what ran then
         return TrainConfig.from_dict(data, source=str(self.config_path)).resolve()
 
     def write_config(self, config: TrainConfig) -> None:
