@@ -12,8 +12,8 @@ defaults':
   recipe's sparse GP of M = 100 inducing points;
 * ``panda``: P = 20 paths of a pool of 100, T = 50, 256 features, N = 1300 transitions (a
   25-episode run's last update), 14 outputs with the linear prior mean, the RBF policy with
-  the joint-limit clamp, rejection, float32; the default recipe's exact GP (``--num-inducing
-  200`` for the sparse one).
+  the joint-limit clamp, rejection, float32; the default recipe's sparse GP of M = 400
+  inducing inputs picked from the data (``inducing="greedy"``).
 
 Each task's components are built twice: with the default recipe's GP, and with the exact GP
 on the same N transitions (the GP of commit 8fe72b8, whose data term has N support points).
