@@ -1,6 +1,7 @@
 """The fitting objectives (Eq. 4, Titsias' bound) against gpytorch, the fit's stages, and fits on
 ill-conditioned data (issue 17, item 5)."""
 
+import copy
 import math
 
 import gpytorch
@@ -10,7 +11,12 @@ from tensordict import TensorDict
 
 import torchrl_safetraj.models._fit_strategy as fit_strategy
 from torchrl_safetraj.models import GPDynamics
-from torchrl_safetraj.models._fit_strategy import default_hyperparameters, raw_hyperparameters
+from torchrl_safetraj.models._fit_strategy import (
+    Standardisation,
+    default_hyperparameters,
+    raw_hyperparameters,
+    warm_start,
+)
 from torchrl_safetraj.models._fitting import exact_losses, exact_objective, sparse_objective
 from torchrl_safetraj.models.base import column_statistics
 
@@ -126,24 +132,36 @@ def test_a_fit_from_scratch_uses_a_subset_then_all_data_and_a_warm_refit_only_al
     assert sizes == per_output((120, 4))
 
 
-def test_with_refine_iter_0_every_start_fits_on_the_subset_alone(monkeypatch):
+def test_with_refine_iter_0_a_refit_fits_the_default_start_on_the_subset_alone(monkeypatch):
     data = toy_transitions(120, seed=5)
     sizes = _stage_sizes(monkeypatch)
     torch.manual_seed(0)
     gp = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=0).fit(data[:100])
     assert sizes == [(50, 30)] * 2
     sizes.clear()
+    previous = copy.deepcopy(gp._previous_fit())  # its modules are the model's own
     gp.fit(data)
-    assert sizes == [(50, 30)] * 4  # the warm start, then the default start, per output
+    assert sizes == [(50, 30)] * 2  # the warm start is kept as it is, not optimised
+    # each output keeps the better, on all the data, of the warm start and the subset's fit
+    new = Standardisation(gp.input_mean, gp.input_std, gp.target_mean, gp.target_std)
+    kept, _ = warm_start(gp._previous_fit(), new)
+    warm, _ = warm_start(previous, new)
+    x = (gp.train_inputs - gp.input_mean) / gp.input_std
+    y = ((gp.train_targets - gp.target_mean) / gp.target_std).T.contiguous()
+    losses = gp._staged_fit().output_losses
+    assert (losses(x, y, kept, None) <= losses(x, y, warm, None) + 1e-12).all()
+    assert not torch.allclose(kept, warm)  # the subset's fit won somewhere
     gp_small = GPDynamics(2, 1, fit_subset_size=50, max_iter=30, refine_iter=0)
     sizes.clear()
     gp_small.fit(data[:40])  # no more transitions than the subset: all of them
     assert sizes == [(40, 30)] * 2
 
 
-def test_refine_iter_must_not_be_negative():
+def test_refine_iter_must_not_be_negative_and_0_needs_the_restart():
     with pytest.raises(ValueError, match="refine_iter >= 0 .* got 300, -1 and"):
         GPDynamics(2, 1, refine_iter=-1)
+    with pytest.raises(ValueError, match="refine_iter=0 keeps a refit's warm start .* restart"):
+        GPDynamics(2, 1, refine_iter=0, restart=False)
 
 
 def test_exact_losses_are_the_objectives_terms_per_output():

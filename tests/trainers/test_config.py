@@ -157,6 +157,10 @@ def test_names_and_paths():
         ({"num_inducing": -1}, r"num_inducing must be an integer >= 0, got -1"),
         ({"gp_inducing": "kmeans"}, r"unknown gp_inducing 'kmeans'; choose one of: learned, g"),
         ({"gp_refine_iter": -1}, r"gp_refine_iter must be an integer >= 0, got -1"),
+        (
+            {"gp_refine_iter": 0, "gp_restart": False},
+            r"gp_refine_iter 0 keeps a refit's warm start as it is and needs gp_restart",
+        ),
         ({"reward_width_start": 0.0}, r"reward_width_start must be a positive number or none"),
         ({"min_kept_fraction": 1.0}, r"min_kept_fraction must be a number in \[0, 1\), got 1.0"),
         ({"reward_width_steps": 1.5}, r"reward_width_steps must be a number in \[0, 1\], got 1.5"),

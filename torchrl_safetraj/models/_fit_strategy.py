@@ -8,8 +8,9 @@ from one or two starting points, one run per output at every stage:
   them when there are no more than ``subset_size``);
 * warm start: a refit starts from the previous fit's hyper-parameters (and inducing inputs),
   mapped to the new data's standardisation, and runs the stage on all the data alone;
-* subset only (``refine_iter = 0``): either start runs ``max_iter`` iterations on the subset
-  alone, so a fit costs no likelihood evaluation on all the data but the comparison below;
+* subset only (``refine_iter = 0``, with ``restart``): beyond ``subset_size`` transitions a
+  refit keeps the warm start as it is and fits from the default start on the subset alone, so
+  it costs no likelihood evaluation on all the data but the comparison below;
 * restart: a refit also starts from the default hyper-parameters (with ``restart``; otherwise
   only if the warm start diverges);
 * per output: the outputs are independent, so each keeps the hyper-parameters of whichever
@@ -166,7 +167,7 @@ class StagedFit:
         candidates = []
         for raw, inducing, warm in self._starts(x, y.shape[0], standardisation, previous):
             raw, inducing, loss = self._optimise(x, y, raw, inducing, warm)
-            if torch.isfinite(loss):
+            if loss is None or torch.isfinite(loss):
                 candidates.append((raw, inducing))
                 if not self.restart:
                     break
@@ -211,7 +212,8 @@ class StagedFit:
 
     def _optimise(self, x, y, raw, inducing, warm):
         """L-BFGS from ``raw`` (and ``inducing``): a subset stage unless ``warm``, then all data
-        (with ``refine_iter = 0``: the subset stage alone, from either start).
+        (with ``refine_iter = 0``: the subset stage alone, and no stage from a warm start; its
+        loss is then ``None``).
 
         Every stage runs one L-BFGS per output (see :meth:`_minimise_output`).
         """
@@ -221,12 +223,13 @@ class StagedFit:
             subset = max(subset, 2 * self.num_inducing)
         if num_data <= subset:
             stages = [(num_data, self.max_iter)]
-        elif not self.refine_iter:  # the subset alone, from either start
-            stages = [(subset, self.max_iter)]
+        elif not self.refine_iter:  # the subset alone: a warm start is kept as it is
+            stages = [] if warm else [(subset, self.max_iter)]
         elif warm:
             stages = [(num_data, self.refine_iter)]
         else:
             stages = [(subset, self.max_iter), (num_data, self.refine_iter)]
+        loss = None  # no stage: nothing optimised, nothing to diverge
         generator = torch.Generator().manual_seed(0)
         for size, max_iter in stages:
             rows = torch.randperm(num_data, generator=generator)[:size].sort().values

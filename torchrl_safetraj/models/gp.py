@@ -82,9 +82,10 @@ class GPDynamics(nn.Module):
         refine_iter: L-BFGS iterations (per output) on all ``N > fit_subset_size``
             transitions: after the subset stage of a fit from scratch, or alone in a
             warm-started refit (which thus costs about ``refine_iter`` evaluations of the full
-            likelihood). ``0``: no stage on all the data; a refit's warm start runs
-            ``max_iter`` iterations on the subset too, and all the data only pick each
-            output's better start. A fit then costs ``O(fit_subset_size^3)`` per iteration
+            likelihood). ``0`` (with ``restart``): no stage on all the data; beyond
+            ``fit_subset_size`` transitions a refit keeps the warm start as it is, fits from
+            the default start on the subset, and all the data only pick each output's better
+            one. A refit then costs ``max_iter`` evaluations of ``O(fit_subset_size^3)``
             whatever ``N``.
         fit_subset_size: see ``max_iter`` (for the sparse GP at least ``2 num_inducing``).
         fit_tolerance: an output's L-BFGS stops when its loss per datum changes by less than
@@ -162,6 +163,11 @@ class GPDynamics(nn.Module):
             raise ValueError(
                 f"fit_subset_size must be >= 2, refine_iter >= 0 and fit_tolerance >= 0, got "
                 f"{fit_subset_size}, {refine_iter} and {fit_tolerance}."
+            )
+        if refine_iter == 0 and not restart:
+            raise ValueError(
+                "refine_iter=0 keeps a refit's warm start as it is, so it needs restart=True "
+                "(the fit from the default start on the subset); or set refine_iter >= 1."
             )
         self.max_iter = max_iter
         self.refine_iter = refine_iter

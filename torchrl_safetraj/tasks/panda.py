@@ -289,14 +289,18 @@ RECIPES: dict[str, Recipe] = {
         num_centers=30,
         num_inducing=400,
         gp_inducing="greedy",
+        gp_max_iter=50,
         gp_refine_iter=0,
         notes={
             "num_inducing": "the paths' data term over at most 400 of the transitions, picked "
-            "by pivoted Cholesky after hyper-parameters fitted on a subset of 300 alone, "
-            "predicts as the exact GP on a run's last episode and cuts the refits and the "
-            "policy step (docs/notes/2026-12-24-panda-fast-fit.md)",
+            "by pivoted Cholesky, predicts the next episode as the exact GP and cuts a policy "
+            "step 1.4x at N = 1300 (docs/notes/2026-12-24-panda-fast-fit.md)",
             "gp_inducing": "see num_inducing",
-            "gp_refine_iter": "see num_inducing",
+            "gp_refine_iter": "a refit that keeps the warm start and fits from scratch on a "
+            "subset of 300 for 50 iterations, the better per output, predicts the next episode "
+            "as well as one refined on all N and costs a fraction at N = 1250 "
+            "(docs/notes/2026-12-24-panda-fast-fit.md)",
+            "gp_max_iter": "see gp_refine_iter",
             "policy_steps": "the reach is found in the first updates and then only refined: "
             "60 steps keep a run of 25 episodes under 30 minutes",
             "path_pool": "100 functions drawn once per update, 20 per step, halve a policy "

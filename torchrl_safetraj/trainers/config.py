@@ -185,6 +185,11 @@ class TrainConfig:
         _choice("world_model", self.world_model, WORLD_MODELS)
         _choice("gp_mean", self.gp_mean, GP_MEANS)
         _choice("gp_inducing", self.gp_inducing, GP_INDUCING)
+        if self.gp_refine_iter == 0 and self.gp_restart is False:
+            raise ValueError(
+                "gp_refine_iter 0 keeps a refit's warm start as it is and needs gp_restart (the "
+                "fit from scratch on the subset): drop --no-gp-restart or set --gp-refine-iter."
+            )
         _choice("gate_fallback", self.gate_fallback, GATE_FALLBACKS)
         if self.gate_fallback != "certified" and self.max_violation_prob is None:
             raise ValueError(
