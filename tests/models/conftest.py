@@ -55,7 +55,7 @@ def sparse_gp():
 
 @pytest.fixture(scope="session")
 def greedy_gp():
-    """A greedy sparse GP with padding: more slots than its outputs need."""
+    """A greedy sparse GP whose outputs picked different numbers of inputs: one is padded."""
     torch.manual_seed(0)
     return GPDynamics(2, 1, num_inducing=120, inducing="greedy").fit(toy_transitions(150, seed=1))
 

@@ -4,9 +4,10 @@ For :class:`~torchrl_safetraj.models.gp.GPDynamics` with ``inducing="greedy"``: 
 hyper-parameters are fitted as for the exact GP, and then each output takes as its ``M``
 inducing inputs the training inputs that a pivoted Cholesky factorisation of its correlation
 matrix ``R`` picks, one at a time, each where the residual variance ``R_ii - Q_ii`` of the
-Nystrom approximation ``Q`` over the points already picked is largest (the greedy choice of
-Fine and Scheinberg; Burt, Rasmussen and van der Wilk, 2020, show that such a choice makes
-Titsias' bound tight with few points). Its cost is ``O(N M^2)`` per output, with no gradient.
+Nystrom approximation ``Q`` over the points already picked is largest (the incomplete
+Cholesky factorisation of Fine and Scheinberg, 2001; the greedy conditional-variance choice that
+Burt, Rasmussen and van der Wilk, 2020, recommend for Titsias' bound). Its cost is ``O(N M^2)``
+per output, with no gradient.
 
 A point whose residual variance is at most ``tolerance`` adds almost nothing the others do not
 explain, and would make ``K_zz`` nearly singular (its inverse multiplies the pathwise update

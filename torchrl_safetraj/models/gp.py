@@ -31,7 +31,7 @@ from torchrl_safetraj.models._fit_strategy import (
     Standardisation,
     default_hyperparameters,
 )
-from torchrl_safetraj.models._inducing import greedy_inducing
+from torchrl_safetraj.models._inducing import FAR, greedy_inducing
 from torchrl_safetraj.models.base import column_statistics, model_inputs, transition_pairs
 from torchrl_safetraj.models.pathwise import DEFAULT_MAX_MEMORY, GPSamplePaths, draw_paths
 from torchrl_safetraj.models.posterior import ExactPosterior, SparsePosterior
@@ -282,7 +282,9 @@ class GPDynamics(nn.Module):
             self.covar_module.base_kernel.raw_lengthscale.copy_(raw[:, None, :-2])
             self.covar_module.raw_outputscale.copy_(raw[:, -2])
             self.likelihood.noise_covar.raw_noise.copy_(raw[:, -1:])
-            if inducing is not None:
+            if self._picks_inducing:  # as many slots as an output picked: fewer at small N
+                self.inducing_points = nn.Parameter(inducing, requires_grad=False)
+            elif inducing is not None:
                 self.inducing_points.copy_(inducing)
             self._set_data(inputs, targets, standardisation)
             self.mean_weight, self.mean_bias = (t.detach().clone() for t in linear)
@@ -457,15 +459,17 @@ class GPDynamics(nn.Module):
         return PreviousFit(self.covar_module, self.likelihood, inducing, standardisation)
 
     def _pick_inducing(self, inputs: Tensor, standardisation: Standardisation, raw: Tensor):
-        """The greedy inducing inputs ``(D, M, E)`` of the fitted raw hyper-parameters: picked
+        """The greedy inducing inputs ``(D, M', E)`` of the fitted raw hyper-parameters: picked
         until a point would explain less than 1 % of the noise variance (``s r < 0.01 noise``
-        for its residual correlation ``r`` and the signal variance ``s``)."""
+        for its residual correlation ``r`` and the signal variance ``s``); ``M' <= M`` is the
+        most any output picked (at most ``N``), the others padded."""
         kernel, noise = self.covar_module, self.likelihood.noise_covar
         lengthscale = kernel.base_kernel.raw_lengthscale_constraint.transform(raw[:, :-2])
         outputscale = kernel.raw_outputscale_constraint.transform(raw[:, -2])
         tolerance = 0.01 * noise.raw_noise_constraint.transform(raw[:, -1]) / outputscale
         x = (inputs - standardisation.input_mean) / standardisation.input_std
-        return greedy_inducing(x, lengthscale, self.num_inducing, tolerance=tolerance)
+        picks = greedy_inducing(x, lengthscale, self.num_inducing, tolerance=tolerance)
+        return picks[:, : int((picks[..., 0] < FAR / 2).sum(-1).max())]
 
     @property
     def _picks_inducing(self) -> bool:
@@ -502,6 +506,10 @@ class GPDynamics(nn.Module):
             key = prefix + name
             if key in state_dict:
                 setattr(self, name, torch.empty_like(state_dict[key], dtype=self.dtype))
+        key = prefix + "inducing_points"
+        if self._picks_inducing and key in state_dict:
+            empty = torch.empty_like(state_dict[key], dtype=self.dtype)
+            self.inducing_points = nn.Parameter(empty, requires_grad=False)
 
     def extra_repr(self) -> str:
         kind = "exact" if self.num_inducing is None else f"sparse, M={self.num_inducing}"
