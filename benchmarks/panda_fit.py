@@ -13,12 +13,14 @@ log predictive density (lower is better for both).
 Variants (each ``GPDynamics(14, 7, mean="linear", min_lengthscale=0.5)``, the Panda's, with
 refits restarted):
 
-* ``exact, refined``: the exact GP, L-BFGS on a subset of 300 then 10 iterations on all the
-  data (``refine_iter=10``; the Panda's default before 2026-12-24): the baseline;
-* ``exact, subset``: the exact GP fitted on the subset alone (``refine_iter=0``);
-* ``greedy M=400, subset``: the Panda's default recipe: the same hyper-parameters, then 400
-  inducing inputs per output picked by pivoted Cholesky (``inducing="greedy"``);
-* ``greedy M=400, subset 200``: with a subset of 200.
+* ``exact, refined``: the exact GP, 100 L-BFGS iterations on a subset of 300 then 10 on all
+  the data, both from the default start and (10 on all) from the warm start
+  (``refine_iter=10``; the Panda's default before 2026-12-24): the baseline;
+* ``exact, subset``: the exact GP with ``refine_iter=0``: the warm start kept as it is, 100
+  iterations from the default start on the subset, all the data picking per output;
+* ``greedy M=400, subset``: the same hyper-parameters, then up to 400 inducing inputs per
+  output picked by pivoted Cholesky (``inducing="greedy"``);
+* ``the recipe's``: that with 50 iterations, the Panda's default recipe.
 
 ``ratio`` is the baseline's refit time over the row's. A policy step's time on the greedy GP
 is in ``benchmarks/policy_step.py --task panda``.
@@ -47,11 +49,11 @@ VARIANTS = {
     "exact, refined": {},
     "exact, subset": {"refine_iter": 0},
     "greedy M=400, subset": {"refine_iter": 0, "num_inducing": 400, "inducing": "greedy"},
-    "greedy M=400, subset 200": {
+    "the recipe's": {
         "refine_iter": 0,
         "num_inducing": 400,
         "inducing": "greedy",
-        "fit_subset_size": 200,
+        "max_iter": 50,
     },
 }
 BASELINE = "exact, refined"

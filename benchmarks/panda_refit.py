@@ -23,7 +23,8 @@ Reproducing the documented case (seed 1 under the defaults before the fix; about
 one core, then about a minute for this script)::
 
     safetraj train --task panda --seed 1 --episodes 14 --threads 1 --no-progress --no-video \\
-        --no-gp-restart --init-weight-std 0.3 --explosion-factor 0 --output-dir runs-old
+        --no-gp-restart --num-inducing 0 --gp-max-iter 100 --gp-refine-iter 10 \\
+        --init-weight-std 0.3 --explosion-factor 0 --output-dir runs-old
     OMP_NUM_THREADS=1 python benchmarks/panda_refit.py runs-old/panda-rejection-seed1
 """
 

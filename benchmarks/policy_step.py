@@ -106,7 +106,6 @@ def setup(task_name: str, num_inducing: int | None = None):
     config = TrainConfig(
         task=task_name,
         gp_max_iter=5,
-        gp_restart=False,
         num_inducing=num_inducing,
         wandb="disabled",
         video=False,

@@ -68,7 +68,7 @@ def panda_data(task, n: int, seed: int = 0) -> TensorDict:
 
 def setup(task_name: str):
     """The run's task, actor and fitted model, and a shield of that model around the actor."""
-    config = TrainConfig(task=task_name, gp_max_iter=5, gp_restart=False).resolve()
+    config = TrainConfig(task=task_name, gp_max_iter=5).resolve()
     task = config.make_task()
     torch.manual_seed(0)
     policy, actor = make_actor(config, task)

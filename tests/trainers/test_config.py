@@ -243,9 +243,10 @@ def test_every_resolved_value_of_each_recipe_is_the_documented_one():
         assert cells == [shown(BASE[name])] + [shown(getattr(cfg, name)) for cfg in configs], name
 
 
-def test_the_low_ceiling_panda_is_the_panda_at_0_52_m_with_a_slower_warm_up():
+def test_the_low_ceiling_panda_is_the_panda_at_0_52_m_with_a_slower_warm_up_and_exact_gp():
     low = TrainConfig(task="panda-low-ceiling").resolve()
-    spelled = TrainConfig(task="panda", ceiling=0.52, random_action_scale=0.2).resolve()
+    exact = dict(num_inducing=0, gp_max_iter=100, gp_refine_iter=10)  # as its grid measured
+    spelled = TrainConfig(task="panda", ceiling=0.52, random_action_scale=0.2, **exact).resolve()
     assert dataclasses.replace(low, task="panda") == dataclasses.replace(spelled, ceiling=None)
     assert low.make_task().ceiling == spelled.make_task().ceiling == 0.52
     assert TrainConfig(task="panda-low-ceiling", recipe="paper").resolve().random_action_scale == 1

@@ -621,7 +621,8 @@ def test_threads_set_torchs_thread_count(tmp_path, monkeypatch):
 def test_the_gp_of_a_run_restarts_its_refits_as_the_task_default_says(task, restart):
     model, _ = experiment.make_world_model(TrainConfig(task=task).resolve(), get_task(task))
     assert model.restart is restart
-    flipped = TrainConfig(task=task, gp_restart=not restart).resolve()
+    # (the Panda's subset-only refits need the restart: off, they refine on all data)
+    flipped = TrainConfig(task=task, gp_restart=not restart, gp_refine_iter=10).resolve()
     assert experiment.make_world_model(flipped, get_task(task))[0].restart is not restart
 
 

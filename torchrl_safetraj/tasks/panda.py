@@ -294,7 +294,7 @@ RECIPES: dict[str, Recipe] = {
         notes={
             "num_inducing": "the paths' data term over at most 400 of the transitions, picked "
             "by pivoted Cholesky, predicts the next episode as the exact GP and cuts a policy "
-            "step 1.4x at N = 1300 (docs/notes/2026-12-24-panda-fast-fit.md)",
+            "step 1.3x at N = 1300 (docs/notes/2026-12-24-panda-fast-fit.md)",
             "gp_inducing": "see num_inducing",
             "gp_refine_iter": "a refit that keeps the warm start and fits from scratch on a "
             "subset of 300 for 50 iterations, the better per output, predicts the next episode "
@@ -424,8 +424,16 @@ def make_low_ceiling_panda_task(*, ceiling: float = BINDING_CEILING, **options) 
         "default",
         description="the Panda as tuned here, with a slower random warm-up under a low ceiling",
         random_action_scale=BINDING_RANDOM_ACTION_SCALE,
+        num_inducing=0,
+        gp_max_iter=100,
+        gp_refine_iter=10,
         notes={"random_action_scale": "a uniform random episode ends at its first violation "
-               "within a few steps: too few data for the first fit (docs/panda_model.md)"},
+               "within a few steps: too few data for the first fit (docs/panda_model.md)",
+               "num_inducing": "the exact GP refined on all data, as in the measured grid: the "
+               "subset-only fit's predictive densities were 0.5-2.3 nats per datum lower on "
+               "the Panda's data, unmeasured where the ceiling binds "
+               "(docs/notes/2026-12-24-panda-fast-fit.md)",
+               "gp_max_iter": "see num_inducing", "gp_refine_iter": "see num_inducing"},
     )  # fmt: skip
     return dataclasses.replace(
         task, name="panda-low-ceiling", recipes={**task.recipes, "default": default}
