@@ -183,11 +183,10 @@ class StagedFit:
         (``+inf`` where it fails)."""
         if inducing is None:
             return exact_losses(x, y, raw, **self._floors())
-        losses = []
+        losses = []  # the sparse bound, one output at a time
         for d in range(y.shape[0]):
-            params = [raw[d : d + 1]] if inducing is None else [raw[d : d + 1], inducing[d : d + 1]]
-            objective = self._objective(x, y[d : d + 1], sparse=inducing is not None)
-            loss, *_ = objective(*params)
+            objective = self._objective(x, y[d : d + 1], sparse=True)
+            loss, *_ = objective(raw[d : d + 1], inducing[d : d + 1])
             losses.append(loss)
         return torch.stack(losses)
 
