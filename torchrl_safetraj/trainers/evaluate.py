@@ -304,6 +304,12 @@ def evaluation_metrics(
         (['eval_final_distance', 'eval_min_margin', 'eval_task_return', 'success_rate', 'violation_rate'], 0.0, 0.0)
     """
     results, _ = evaluate_policy(task, policy, episodes=episodes, seed=seed, env=env)
+    return evaluation_columns(results)
+
+
+def evaluation_columns(results: list[dict[str, float]]) -> dict[str, float]:
+    """The evaluation columns of ``metrics.csv`` (:func:`evaluation_metrics`) from the
+    :func:`episode_metrics` of the rollouts."""
     summary = summarise(results)
     return {
         "success_rate": summary["success_rate"],
@@ -319,6 +325,7 @@ __all__ = [
     "caption_frames",
     "check_renders",
     "episode_metrics",
+    "evaluation_columns",
     "evaluation_metrics",
     "evaluate_policy",
     "frame_captions",

@@ -22,7 +22,8 @@ from torchrl_safetraj.trainers.bookkeeping import EpisodeCheck, EpisodeLog, Poli
 from torchrl_safetraj.trainers.checkpoints import RunCheckpoints, UpdateProgress
 from torchrl_safetraj.trainers.config import TrainConfig
 from torchrl_safetraj.trainers.deployment import GateHook, ShieldRefresh
-from torchrl_safetraj.trainers.evaluate import evaluate_policy, evaluation_metrics, make_real_env
+from torchrl_safetraj.trainers.eval_workers import EvaluationWorkers
+from torchrl_safetraj.trainers.evaluate import evaluate_policy, evaluation_columns, make_real_env
 from torchrl_safetraj.trainers.experiment import build
 from torchrl_safetraj.trainers.logging import log_episode, log_media, make_logger
 from torchrl_safetraj.trainers.metrics import UpdateStats
@@ -83,7 +84,8 @@ class Run:
         eval_episodes: int | None = None,
     ) -> None:
         run.lock()
-        torch.set_num_threads(run_threads(config.threads))
+        threads = run_threads(config.threads)
+        torch.set_num_threads(threads)
         self.config = config
         self.run = run
         self.eval_episodes = config.eval_episodes if eval_episodes is None else eval_episodes
@@ -92,8 +94,11 @@ class Run:
         state = exp.state
         stats = UpdateStats()
         self.progress = None
-        self._eval_env = None  # the real env of the evaluation rollouts, reused
-        self._video_env = None  # the same, rendering
+        # the evaluation rollouts, on as many processes as the run has threads
+        self._evaluator = EvaluationWorkers(
+            config, exp.task, exp.actor, processes=min(threads, self.eval_episodes)
+        )
+        self._video_env = None  # the real env of the GIF's episode, rendering
         self.explosion_guard = None
         if config.explosion_factor:
             self.explosion_guard = ExplosionGuard(
@@ -300,6 +305,7 @@ class Run:
             print(message, flush=True)
 
     def _on_update_start(self, fit_s: float) -> None:
+        self._evaluator.start()  # the workers build their envs while the update runs
         self.update.start()
         restart_lr_schedule(self.lr_schedule)
         if self.reward_width is not None:
@@ -316,14 +322,8 @@ class Run:
         rollouts, from the same seeds after every update), plots, and a GIF of one episode."""
         if self.progress is not None:
             self.progress.close_update()
-        if self._eval_env is None:
-            self._eval_env = make_real_env(self.exp.task)
-        columns = evaluation_metrics(
-            self.exp.task,
-            self.exp.actor,
-            seed=self.config.seed + 20_000,
-            env=self._eval_env,
-            episodes=self.eval_episodes,
+        columns = evaluation_columns(
+            self._evaluator.evaluate(seed=self.config.seed + 20_000, episodes=self.eval_episodes)
         )
         plot = plot_runs([self.run], self.run.plot_path)
         frames = None
@@ -352,9 +352,9 @@ class Run:
             self.progress.close()
         if self.run.read_metrics():
             plot_runs([self.run], self.run.plot_path)
-        for env in (self._eval_env, self._video_env):
-            if env is not None:
-                env.close()
+        self._evaluator.close()
+        if self._video_env is not None:
+            self._video_env.close()
 
     # -- running -------------------------------------------------------------------------
 
@@ -376,6 +376,7 @@ class Run:
                 self._run_pending_update()
             self.trainer.train()
         finally:
+            self._evaluator.close()  # also when the run fails: no worker outlives it
             if isinstance(self.logger, WandbLogger):
                 self.logger.experiment.finish()
             self.run.unlock()
