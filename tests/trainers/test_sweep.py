@@ -4,8 +4,10 @@ no Ray, and ``safetraj plot`` over a sweep folder."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -368,3 +370,43 @@ def test_summary_of_a_run_not_started_yet(tmp_path):
     assert (row["experiment"], row["seed"], row["episodes"]) == ("cartpole-rejection", 0, 0)
     assert (row["violating_episodes"], row["first_success"], row["wall_time_s"]) == (0, None, 0)
     assert math.isnan(row["final_return"])
+
+
+def test_records_of_finished_runs_are_done_and_cannot_be_extended(tiny_sweep, tmp_path):
+    # a finished sweep kept without its checkpoints: config.yaml and metrics.csv per run
+    out, _ = tiny_sweep
+    for name in RUNS:
+        (tmp_path / name).mkdir()
+        for kept in ("config.yaml", "metrics.csv"):
+            shutil.copy(out / name / kept, tmp_path / name / kept)
+    options = {**TINY_OPTIONS, "video": False, "episodes": 1, "threads": 1}
+    plan = plan_sweep(
+        options, safety=["penalty", "none"], seeds=[0, 1], output_dir=str(tmp_path), resume=True
+    )
+    assert [item.action for item in plan] == ["done"] * 4
+    original = plan_sweep(
+        options,
+        safety=["penalty", "none"],
+        seeds=[0, 1],
+        output_dir=str(out),
+        resume=True,
+    )
+    for kept, ran in zip(plan, original, strict=True):  # the same rows of summary.csv
+        row, expected = run_summary(kept.config), run_summary(ran.config)
+        assert row.pop("run_dir") == str(tmp_path / kept.config.run_name)
+        assert expected.pop("run_dir") == str(out / ran.config.run_name)
+        assert row == expected and row["episodes"] == 1
+    options["episodes"] = 2
+    with pytest.raises(
+        ValueError,
+        match=r"cartpole-penalty-seed0 holds only the record of a finished run \(config.yaml "
+        r"and metrics.csv, no checkpoint\) of 1 policy episodes, which cannot be extended to "
+        r"--episodes 2",
+    ):
+        plan_sweep(options, safety=["penalty"], seeds=[0], output_dir=str(tmp_path), resume=True)
+    # the record of a run cut off before it finished: nothing to go on from, so it starts again
+    cut = tmp_path / "cartpole-none-seed1"
+    run = RunDir.open(cut, need_checkpoint=False)
+    run.write_config(dataclasses.replace(run.read_config(), episodes=2))  # it was to run 2
+    (item,) = plan_sweep(options, safety=["none"], seeds=[1], output_dir=str(tmp_path), resume=True)
+    assert item.action == "restart"

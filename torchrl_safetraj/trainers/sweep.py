@@ -97,8 +97,10 @@ def parse_seeds(specs: Sequence[str]) -> list[int]:
 class PlannedRun:
     """One run of the grid: its resolved config and what the sweep does with it.
 
-    ``action`` is ``"start"`` (a new run folder), ``"restart"`` (a folder killed before its
-    first checkpoint: started again), ``"resume"`` (from its checkpoint) or ``"done"``.
+    ``action`` is ``"start"`` (a new run folder), ``"restart"`` (a folder without a
+    checkpoint whose run did not finish: started again), ``"resume"`` (from its checkpoint)
+    or ``"done"`` (all its episodes in its checkpoint, or in its record: ``config.yaml`` and
+    ``metrics.csv`` alone, as a finished sweep is kept in a repository).
     """
 
     config: TrainConfig
@@ -202,17 +204,29 @@ def _action(config: TrainConfig, *, resume: bool) -> str:
                 f"run folder {run.path} was trained with {name}={getattr(saved, name)!r}, got "
                 f"{value!r}; resume a sweep with the options it started with."
             )
-    if not run.has_checkpoint():  # killed before its first checkpoint
-        return "restart"
-    run.check_metrics_columns()
-    done = run.episodes_done()
+    total = config.random_episodes + config.episodes
+    record = not run.has_checkpoint()  # config.yaml and metrics.csv alone
+    if record:
+        done = len(run.read_metrics())
+        if done < saved.random_episodes + saved.episodes:  # cut off, no checkpoint to go on
+            return "restart"
+    else:
+        run.check_metrics_columns()
+        done = run.episodes_done()
     if done - config.random_episodes > config.episodes:
         raise ValueError(
             f"run folder {run.path} has already run {done - config.random_episodes} policy "
             f"episodes; --episodes must be at least that (more extends the runs), got "
             f"{config.episodes}."
         )
-    return "done" if done >= config.random_episodes + config.episodes else "resume"
+    if record and done < total:
+        raise ValueError(
+            f"run folder {run.path} holds only the record of a finished run (config.yaml and "
+            f"metrics.csv, no checkpoint) of {done - config.random_episodes} policy episodes, "
+            f"which cannot be extended to --episodes {config.episodes}; give the --episodes "
+            "it ran, or move the folder away to run it again."
+        )
+    return "done" if done >= total else "resume"
 
 
 # -- running --------------------------------------------------------------------------------
