@@ -3,6 +3,7 @@ them when a worker cannot build the run's task."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import types
 
@@ -68,3 +69,21 @@ def test_processes_must_be_a_positive_integer():
     task, actor = actor_of(config)
     with pytest.raises(ValueError, match="processes must be a positive integer, got 0"):
         EvaluationWorkers(config, task, actor, processes=0)
+
+
+def test_a_worker_that_cannot_start_leaves_the_episodes_to_this_process(monkeypatch):
+    # mocked: a platform whose subprocess cannot start the worker (no fd passing, say)
+    def no_process(*args, **kwargs):
+        raise OSError("no processes here")
+
+    monkeypatch.setattr(subprocess, "Popen", no_process)
+    config = TrainConfig(task="cartpole").resolve()
+    task, actor = actor_of(config)
+    workers = EvaluationWorkers(config, task, actor, processes=3)
+    try:
+        with pytest.warns(RuntimeWarning, match="cannot start its process: no processes here"):
+            results = workers.evaluate(seed=2, episodes=2)
+        assert results == evaluate_policy(task, actor, episodes=2, seed=2)[0]
+        assert workers.processes == 1
+    finally:
+        workers.close()

@@ -130,9 +130,15 @@ class EvaluationWorkers:
             ours, theirs = socket.socketpair()
             fd = theirs.fileno()
             code = f"from {__name__} import _main; _main({fd})"
-            proc = subprocess.Popen(
-                [sys.executable, "-c", code], pass_fds=(fd,), stdout=subprocess.DEVNULL
-            )
+            try:
+                proc = subprocess.Popen(
+                    [sys.executable, "-c", code], pass_fds=(fd,), stdout=subprocess.DEVNULL
+                )
+            except (OSError, ValueError) as err:  # no process, or no fd to pass on this OS
+                ours.close()
+                theirs.close()
+                self._alone(f"cannot start its process: {err}")
+                return
             theirs.close()
             conn = Connection(ours.detach())
             _send(conn, (list(sys.path), self.config.to_dict()))
