@@ -81,7 +81,7 @@ class _WorkerFailed(Exception):
 class EvaluationWorkers:
     """Evaluates a run's actor on real rollouts, on ``processes`` processes in all.
 
-    The workers are spawned once, at :meth:`start` or the first call (each builds the task,
+    The workers are started once, at :meth:`start` or the first call (each builds the task,
     the real env and an actor from the run's config), and then get the actor's state at
     every call.
 
