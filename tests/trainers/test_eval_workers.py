@@ -47,28 +47,31 @@ def test_two_processes_score_each_episode_as_one_process_does():
     workers.close()  # idempotent
 
 
+def assert_evaluates_alone(config: TrainConfig, *, match: str, processes: int = 2, kill=False):
+    """The workers fail (as ``match`` says); the run's process scores every episode itself."""
+    task, actor = actor_of(config)
+    workers = EvaluationWorkers(config, task, actor, processes=processes)
+    try:
+        if kill:  # a worker that dies once it has built its env
+            workers.evaluate(seed=0, episodes=processes)
+            workers._procs[0].kill()
+            workers._procs[0].wait()
+        with pytest.warns(RuntimeWarning, match=match):
+            results = workers.evaluate(seed=4, episodes=3)
+        assert results == evaluate_policy(task, actor, episodes=3, seed=4)[0]
+        assert workers.processes == 1 and not workers._procs
+        assert workers.evaluate(seed=4, episodes=3) == results  # alone from then on
+    finally:
+        workers.close()
+
+
 def test_a_worker_that_cannot_build_the_task_leaves_the_episodes_to_this_process(monkeypatch):
     # a task factory that lives only in this process's memory: a fresh interpreter lacks it
     module = types.ModuleType("in_memory_tasks")
     module.make = lambda **options: get_task("cartpole", **options)
     monkeypatch.setitem(sys.modules, "in_memory_tasks", module)
     config = TrainConfig(task="in_memory_tasks:make").resolve()
-    task, actor = actor_of(config)
-    workers = EvaluationWorkers(config, task, actor, processes=2)
-    try:
-        with pytest.warns(RuntimeWarning, match="evaluation worker failed .*in_memory_tasks"):
-            results = workers.evaluate(seed=4, episodes=3)
-        assert results == evaluate_policy(task, actor, episodes=3, seed=4)[0]
-        assert workers.processes == 1
-    finally:
-        workers.close()
-
-
-def test_processes_must_be_a_positive_integer():
-    config = TrainConfig(task="cartpole").resolve()
-    task, actor = actor_of(config)
-    with pytest.raises(ValueError, match="processes must be a positive integer, got 0"):
-        EvaluationWorkers(config, task, actor, processes=0)
+    assert_evaluates_alone(config, match="evaluation worker failed .*in_memory_tasks")
 
 
 def test_a_worker_that_cannot_start_leaves_the_episodes_to_this_process(monkeypatch):
@@ -78,12 +81,16 @@ def test_a_worker_that_cannot_start_leaves_the_episodes_to_this_process(monkeypa
 
     monkeypatch.setattr(subprocess, "Popen", no_process)
     config = TrainConfig(task="cartpole").resolve()
+    assert_evaluates_alone(config, processes=3, match="cannot start its process: no processes")
+
+
+def test_a_worker_that_dies_leaves_its_episodes_to_this_process():
+    config = TrainConfig(task="cartpole").resolve()
+    assert_evaluates_alone(config, kill=True, match=r"failed \(its process ended\)")
+
+
+def test_processes_must_be_a_positive_integer():
+    config = TrainConfig(task="cartpole").resolve()
     task, actor = actor_of(config)
-    workers = EvaluationWorkers(config, task, actor, processes=3)
-    try:
-        with pytest.warns(RuntimeWarning, match="cannot start its process: no processes here"):
-            results = workers.evaluate(seed=2, episodes=2)
-        assert results == evaluate_policy(task, actor, episodes=2, seed=2)[0]
-        assert workers.processes == 1
-    finally:
-        workers.close()
+    with pytest.raises(ValueError, match="processes must be a positive integer, got 0"):
+        EvaluationWorkers(config, task, actor, processes=0)

@@ -174,17 +174,21 @@ class EvaluationWorkers:
         A worker that fails or dies leaves its episodes to this process (one warning).
         """
         self.start()
+        state = {k: v.detach().cpu().clone() for k, v in self.actor.state_dict().items()}
         try:
             if not self._ready:  # each worker reports once that it has built its env
                 for conn in self._conns:
                     self._receive(conn)
                 self._ready = True
+            shares = self._shares(episodes)
+            for conn, share in zip(self._conns, shares[1:], strict=True):
+                try:
+                    _send(conn, (state, seed, share))
+                except OSError:
+                    raise _WorkerFailed("its process ended") from None
         except _WorkerFailed as err:
             self._alone(str(err))
-        state = {k: v.detach().cpu().clone() for k, v in self.actor.state_dict().items()}
-        shares = [list(range(p, episodes, self.processes)) for p in range(self.processes)]
-        for conn, share in zip(self._conns, shares[1:], strict=True):
-            _send(conn, (state, seed, share))
+            shares = self._shares(episodes)
         results = {}
         for index, share in enumerate(shares):
             if index == 0:
@@ -197,6 +201,9 @@ class EvaluationWorkers:
                 results.update(self._local(seed, [i for s in shares[index:] for i in s]))
                 break
         return [results[i] for i in range(episodes)]
+
+    def _shares(self, episodes: int) -> list[list[int]]:
+        return [list(range(p, episodes, self.processes)) for p in range(self.processes)]
 
     def _local(self, seed: int, indices: list[int]) -> dict[int, dict[str, float]]:
         return dict(
