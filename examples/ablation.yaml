@@ -8,6 +8,7 @@ no-goal-feedback: {goal-feedback: false}
 no-selection: {select-interval: 0}
 no-width-schedule: {reward-width-steps: 0}
 no-undo: {min-kept-fraction: 0}
+full-undo: {undo-fraction: 1}
 no-fallback: {fallback: false}
 no-gp-restart: {gp-restart: false}
 no-fixed-samples: {fixed-samples: false}

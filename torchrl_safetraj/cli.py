@@ -83,6 +83,7 @@ OPTION_GROUPS: dict[str, tuple[str, ...]] = {
         "max_resample_attempts",
         "skip_patience",
         "min_kept_fraction",
+        "undo_fraction",
         "policy_steps",
         "select_interval",
         "lr",

@@ -142,6 +142,7 @@ def test_names_and_paths():
         ({"num_paths": True}, r"num_paths must be an integer >= 1, got True"),
         ({"lr": 0.0}, r"lr must be a positive number, got 0.0"),
         ({"lr_decay": 1.5}, r"lr_decay must be a number in \(0, 1\], got 1.5"),
+        ({"undo_fraction": 0}, r"undo_fraction must be a number in \(0, 1\], got 0"),
         ({"gradient_decay": 0.0}, r"gradient_decay must be a number in \(0, 1\], got 0.0"),
         ({"init_weight_std": -0.1}, r"init_weight_std must be a number >= 0, got -0.1"),
         ({"explosion_factor": 0.5}, r"explosion_factor must be 0 \(no guard\) or a number > 1"),

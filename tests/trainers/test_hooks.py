@@ -210,6 +210,25 @@ def test_guard_undoes_a_step_below_the_kept_fraction(min_kept_fraction, expected
     assert values == pytest.approx(expected, abs=1e-5)
 
 
+def test_guard_backtracks_a_failed_move_by_halves():
+    param = torch.nn.Parameter(torch.tensor([0.1]))
+    stats = UpdateStats()
+    guard = UpdateGuard(stats, [param], skip_patience=9, min_kept_fraction=0.5, undo_fraction=0.5)
+    values = _guarded_steps(_FractionTrainer(param), stats, guard, 6)
+    # 0.1 -> 0.5 (kept 0.5, the undo point) -> 0.9; 0.9 keeps 0.1: halfway back to 0.5, 0.7;
+    # 0.7 keeps 0.3: to 0.6; then 0.55, 0.525: each failure halves the move, where a full
+    # undo (the test above) alternates between 0.5 and 0.9 for ever
+    assert values == pytest.approx([0.5, 0.9, 0.7, 0.6, 0.55, 0.525], abs=1e-5)
+
+
+@pytest.mark.parametrize("undo_fraction", [0.0, 1.5])
+def test_guard_rejects_a_bad_undo_fraction(undo_fraction):
+    with pytest.raises(
+        ValueError, match=rf"undo_fraction must be in \(0, 1\].*got {undo_fraction}"
+    ):
+        UpdateGuard(UpdateStats(), [], skip_patience=3, undo_fraction=undo_fraction)
+
+
 def test_guard_rejects_a_bad_min_kept_fraction():
     with pytest.raises(ValueError, match=r"min_kept_fraction must be in \[0, 1\), got 1.0"):
         UpdateGuard(UpdateStats(), [], skip_patience=3, min_kept_fraction=1.0)

@@ -289,6 +289,7 @@ RECIPES: dict[str, Recipe] = {
         lr=0.03,
         reward_width_start=1.0,
         min_kept_fraction=0.4,
+        undo_fraction=0.5,
         goal_feedback=True,
         select_interval=20,
         num_centers=100,
@@ -308,6 +309,9 @@ RECIPES: dict[str, Recipe] = {
             "(docs/notes/2026-12-17-reward-width.md)",
             "min_kept_fraction": "a step that keeps under 40 % of the trajectories is undone "
             "(docs/notes/2026-12-22-kept-fraction-probe.md)",
+            "undo_fraction": "an undone step goes back halfway, so a move that fails is halved "
+            "instead of repeated for the rest of the update "
+            "(docs/notes/2026-12-25-backtracking-undo.md)",
             "goal_feedback": "LQR feedback at the upright, its gain from the model, holds the "
             "pole (docs/notes/2026-12-20-hold-feedback-and-gradient-decay.md)",
             "select_interval": "each update ends with the best policy it visited, scored every "

@@ -70,6 +70,7 @@ class TrainConfig:
     max_resample_attempts: int | None = None  #: redraws when every trajectory is rejected.
     skip_patience: int | None = None  #: all-rejected steps in a row that end an update.
     min_kept_fraction: float | None = None  #: undo a policy step keeping less than this share.
+    undo_fraction: float | None = None  #: how far an undo goes back to the last kept point; 1: all.
     dtype: str | None = None  #: dtype of the paths, the model env and the policy.
     compile_policy: bool = False  #: torch.compile the policy in imagined rollouts (speed only).
     num_inducing: int | None = None  #: GP only: M inducing points of a sparse GP; 0: exact GP.
@@ -311,7 +312,7 @@ class TrainConfig:
                 "select_interval must be an integer >= 0 (policy steps between scores; 0: "
                 f"the update ends with its last policy), got {self.select_interval!r}."
             )
-        for name in ("lr_decay", "gradient_decay", "random_action_scale"):
+        for name in ("lr_decay", "gradient_decay", "random_action_scale", "undo_fraction"):
             value = getattr(self, name)
             if not _is_number(value) or not 0 < value <= 1:
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}.")

@@ -161,6 +161,7 @@ class Run:
             [p for group in exp.optimizer.param_groups for p in group["params"]],
             skip_patience=config.skip_patience,
             min_kept_fraction=config.min_kept_fraction,
+            undo_fraction=config.undo_fraction,
             fallback=self._fall_back if config.fallback else None,
         )
         self.selection = None

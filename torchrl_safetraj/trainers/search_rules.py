@@ -111,8 +111,12 @@ class UpdateGuard(TrainerHookBase):
 
     - **Undo** (after each step, ``post_optim``): a step whose rollout kept no trajectory, or
       fewer than a fraction ``min_kept_fraction`` of them, is undone: the parameters go back
-      to the last ones of this update whose rollout kept enough, and the next step starts
-      there with fresh samples. The estimator is blind to how many trajectories it drops,
+      a fraction ``undo_fraction`` of the way from the ones that rollout evaluated to the
+      last ones of this update whose rollout kept enough, and the next step starts there.
+      Going back all the way (``1``) can repeat one failed move for the rest of the update:
+      with ``fixed_samples`` the step from the restored parameters is the same one, undone
+      again (docs/notes/2026-12-25-backtracking-undo.md); going back halfway is a
+      backtracking line search, each failure halving the move until a point keeps enough. The estimator is blind to how many trajectories it drops,
       so a policy the model predicts to violate from most starts can still score high on
       its few lucky draws; on the cart-pole such policies broke the bound in the next real
       episode (docs/notes/2026-12-17-reward-width.md). The threshold is a chance constraint
@@ -137,7 +141,12 @@ class UpdateGuard(TrainerHookBase):
     Keyword Args:
         skip_patience: steps in a row without a kept trajectory before the update ends.
         min_kept_fraction: in ``[0, 1)``; ``0`` (default) undoes only steps that keep nothing.
+        undo_fraction: in ``(0, 1]``; how far an undo goes back (``1``, default: all the way).
         fallback: see above; ``None``: the update just ends.
+
+    Raises:
+        ValueError: for a ``min_kept_fraction`` outside ``[0, 1)`` or an ``undo_fraction``
+            outside ``(0, 1]``.
     """
 
     def __init__(
@@ -147,16 +156,23 @@ class UpdateGuard(TrainerHookBase):
         *,
         skip_patience: int,
         min_kept_fraction: float = 0.0,
+        undo_fraction: float = 1.0,
         fallback: Callable[[], bool] | None = None,
     ) -> None:
         if not 0.0 <= min_kept_fraction < 1.0:
             raise ValueError(
                 f"UpdateGuard: min_kept_fraction must be in [0, 1), got {min_kept_fraction!r}."
             )
+        if not 0.0 < undo_fraction <= 1.0:
+            raise ValueError(
+                f"UpdateGuard: undo_fraction must be in (0, 1] (1: back to the last parameters "
+                f"that kept enough), got {undo_fraction!r}."
+            )
         self.stats = stats
         self.params = list(params)
         self.skip_patience = skip_patience
         self.min_kept_fraction = min_kept_fraction
+        self.undo_fraction = undo_fraction
         self.fallback = fallback
         self.last_kept: list[torch.Tensor] | None = None  # the undo point
         self._evaluated: list[torch.Tensor] = []
@@ -182,7 +198,8 @@ class UpdateGuard(TrainerHookBase):
         return batch
 
     def after_step(self) -> None:
-        """Keeps the evaluated parameters as the undo point, or undoes the step."""
+        """Keeps the evaluated parameters as the undo point, or undoes the step: the
+        parameters become ``kept + (1 - undo_fraction) * (evaluated - kept)``."""
         stats = self.stats
         if stats.last_num_kept > 0 and stats.last_kept_fraction >= self.min_kept_fraction:
             self.last_kept = self._evaluated
@@ -192,8 +209,10 @@ class UpdateGuard(TrainerHookBase):
         self.empty_in_a_row = self.empty_in_a_row + 1 if stats.last_num_kept == 0 else 0
         if self.last_kept is not None:
             with torch.no_grad():
-                for param, kept in zip(self.params, self.last_kept, strict=True):
-                    param.copy_(kept)
+                for param, kept, evaluated in zip(
+                    self.params, self.last_kept, self._evaluated, strict=True
+                ):
+                    param.copy_(torch.lerp(evaluated, kept, self.undo_fraction))
 
     def _fall_back(self) -> bool:
         if self.fallback is None or not self.fallback():
