@@ -116,10 +116,11 @@ class UpdateGuard(TrainerHookBase):
       Going back all the way (``1``) can repeat one failed move for the rest of the update:
       with ``fixed_samples`` the step from the restored parameters is the same one, undone
       again (docs/notes/2026-12-25-backtracking-undo.md); going back halfway is a
-      backtracking line search, each failure halving the move until a point keeps enough. The estimator is blind to how many trajectories it drops,
-      so a policy the model predicts to violate from most starts can still score high on
-      its few lucky draws; on the cart-pole such policies broke the bound in the next real
-      episode (docs/notes/2026-12-17-reward-width.md). The threshold is a chance constraint
+      backtracking line search, each failure halving the move until a point keeps enough.
+      The estimator is blind to how many trajectories it drops, so a policy the model
+      predicts to violate from most starts can still score high on its few lucky draws; on
+      the cart-pole such policies broke the bound in the next real episode
+      (docs/notes/2026-12-17-reward-width.md). The threshold is a chance constraint
       on the predicted violation rate: it changes which parameters are kept, never which
       trajectories the estimate averages. An update's first step forgets the previous one.
     - **Fall-back** (before each step, ``process_optim_batch``): if the last
